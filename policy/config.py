@@ -1,0 +1,206 @@
+"""Configuration of a FlowPolicy: frozen, validated dataclasses and named presets.
+
+A `PolicyConfig` is everything needed to rebuild the network; it is stored as JSON inside every checkpoint.
+Presets fix the network size; the observation/action spec comes from the data.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+# The network sees time scaled by this factor (reference FlowPolicy: `99 * t`), so flow time t in [0, 1]
+# covers the same embedding range as the DDIM baseline's integer timesteps 0..99.
+FLOW_TIME_SCALE = 99.0
+
+METHODS = ("flowpolicy", "ddim")
+TARGETS = ("live", "stopgrad", "ema")
+
+
+def _positive(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Observation/action interface of a policy.
+
+    The network predicts `horizon` actions from the last `n_obs_steps` observations. As in the reference
+    code, the executed slice is actions[n_obs_steps - 1 : n_obs_steps - 1 + n_action_steps], clipped to the
+    horizon: with horizon 4, n_obs_steps 2 and n_action_steps 4 that is 3 actions per call
+    (`executed_steps`).
+    """
+
+    n_points: int
+    state_dim: int
+    action_dim: int
+    horizon: int = 4
+    n_obs_steps: int = 2
+    n_action_steps: int = 4
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _positive(f.name, getattr(self, f.name))
+        if self.n_obs_steps > self.horizon:
+            raise ValueError(f"n_obs_steps ({self.n_obs_steps}) must be <= horizon ({self.horizon})")
+
+    @property
+    def executed_steps(self) -> int:
+        start = self.n_obs_steps - 1
+        return len(range(self.horizon)[start : start + self.n_action_steps])
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicySpec":
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """DP3 encoder + Diffusion-Policy ConditionalUnet1D sizes."""
+
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    kernel_size: int = 5
+    n_groups: int = 8
+    time_embed_dim: int = 128
+    point_dims: tuple[int, ...] = (64, 128, 256)  # per-point MLP widths, then max-pool
+    point_out_dim: int = 64  # projection after max-pool (+ LayerNorm)
+    state_dims: tuple[int, ...] = (64, 64)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "down_dims", tuple(self.down_dims))
+        object.__setattr__(self, "point_dims", tuple(self.point_dims))
+        object.__setattr__(self, "state_dims", tuple(self.state_dims))
+        for name in ("kernel_size", "n_groups", "time_embed_dim", "point_out_dim"):
+            _positive(name, getattr(self, name))
+        for name in ("down_dims", "point_dims", "state_dims"):
+            dims = getattr(self, name)
+            if not dims:
+                raise ValueError(f"{name} must not be empty")
+            for d in dims:
+                _positive(name, d)
+        if self.kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
+        bad = [d for d in self.down_dims if d % self.n_groups]
+        if bad:
+            raise ValueError(f"down_dims {self.down_dims} must be divisible by n_groups {self.n_groups}")
+
+    @property
+    def obs_feature_dim(self) -> int:
+        return self.point_out_dim + self.state_dims[-1]
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    """Two-segment consistency flow matching (reference defaults)."""
+
+    eps: float = 1e-2
+    num_segments: int = 2
+    boundary: float = 1.0
+    delta_t: float = 1e-2
+    alpha: float = 1e-5
+    num_inference_steps: int = 1
+    target: str = "live"  # live (reference code) | stopgrad (original CFM) | ema (paper text)
+
+    def __post_init__(self) -> None:
+        _positive("num_segments", self.num_segments)
+        _positive("num_inference_steps", self.num_inference_steps)
+        if not 0 < self.eps < 1:
+            raise ValueError(f"eps must be in (0, 1), got {self.eps}")
+        if not 0 < self.delta_t < 1:
+            raise ValueError(f"delta_t must be in (0, 1), got {self.delta_t}")
+        if self.alpha < 0:
+            raise ValueError(f"alpha must be >= 0, got {self.alpha}")
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+
+
+@dataclass(frozen=True)
+class DDIMConfig:
+    """The DP3 baseline head: DDIM, predicting the clean sample."""
+
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "sample"
+    clip_sample: bool = True
+    num_inference_steps: int = 10
+
+    def __post_init__(self) -> None:
+        _positive("num_train_timesteps", self.num_train_timesteps)
+        _positive("num_inference_steps", self.num_inference_steps)
+        if self.beta_schedule != "squaredcos_cap_v2":
+            raise ValueError(f"only beta_schedule 'squaredcos_cap_v2' is supported, got {self.beta_schedule!r}")
+        if self.prediction_type not in ("sample", "epsilon"):
+            raise ValueError(f"prediction_type must be 'sample' or 'epsilon', got {self.prediction_type!r}")
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise ValueError("num_inference_steps must be <= num_train_timesteps")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    spec: PolicySpec
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    ddim: DDIMConfig = field(default_factory=DDIMConfig)
+    method: str = "flowpolicy"
+    preset: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicyConfig":
+        d = json.loads(text)
+        return cls(
+            spec=PolicySpec.from_dict(d["spec"]),
+            network=NetworkConfig(**d["network"]),
+            consistency=ConsistencyConfig(**d["consistency"]),
+            ddim=DDIMConfig(**d["ddim"]),
+            method=d["method"],
+            preset=d.get("preset", "custom"),
+        )
+
+
+PRESETS: dict[str, NetworkConfig] = {
+    # The reference network exactly (~255M parameters).
+    "paper": NetworkConfig(),
+    # Trainable on a 2-core CPU in well under an hour (U-Net ~18M).
+    "cpu-base": NetworkConfig(down_dims=(128, 256, 512)),
+    # The CPU workhorse (U-Net ~5M): minutes per thousand steps.
+    "cpu-small": NetworkConfig(down_dims=(64, 128, 256)),
+    # For unit tests only.
+    "tiny": NetworkConfig(
+        down_dims=(16, 32), kernel_size=3, n_groups=4, time_embed_dim=16,
+        point_dims=(16, 32), point_out_dim=16, state_dims=(16, 16),
+    ),
+}
+
+
+def make_config(
+    preset: str,
+    *,
+    n_points: int,
+    state_dim: int,
+    action_dim: int,
+    method: str = "flowpolicy",
+    horizon: int = 4,
+    n_obs_steps: int = 2,
+    n_action_steps: int = 4,
+    target: str = "live",
+) -> PolicyConfig:
+    """A config from a named preset and the data's observation/action sizes."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
+    return PolicyConfig(
+        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target),
+        method=method, preset=preset,
+    )

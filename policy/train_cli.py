@@ -1,0 +1,89 @@
+"""fp-train: dataset (DP3 zarr) -> FlowPolicy (or DDIM baseline) checkpoint."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import torch
+
+from .config import PRESETS, TARGETS, make_config
+from .dataset import DatasetError, read_dataset
+from .sampler import window_indices
+from .train import TrainConfig, split_episodes, train
+
+
+def resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but no CUDA device is available")
+    return name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fp-train", description=__doc__)
+    p.add_argument("--data", required=True, help="DP3-layout zarr dataset (fp-collect output or imported)")
+    p.add_argument("--out", required=True, help="checkpoint to write, e.g. door-open.pt")
+    p.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS))
+    p.add_argument("--method", default="flowpolicy", choices=["flowpolicy", "ddim"])
+    p.add_argument("--target", default="live", choices=TARGETS, help="consistency target branch (flowpolicy only)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
+    g.add_argument("--epochs", type=int, help="passes over the training windows")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-points", type=int, help="points per cloud (default: the dataset's)")
+    p.add_argument("--val-episodes", type=int, default=1, help="episodes held out for the sample-MSE signal")
+    p.add_argument("--eval-every", type=int, default=250)
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--threads", type=int, help="torch intra-op threads")
+    p.add_argument("--resume", action="store_true", help="continue from <out>.state if present")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        data = read_dataset(args.data)
+        n_data_points = data.data["point_cloud"].shape[1]
+        n_points = args.n_points or n_data_points
+        if n_points > n_data_points:
+            raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
+        config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
+                             action_dim=data.data["action"].shape[1], method=args.method, target=args.target)
+        steps = args.steps or 3000
+        if args.epochs:
+            train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)
+            n_windows = len(window_indices(data.episode_ends, config.spec, train_eps))
+            steps = args.epochs * max(1, n_windows // min(args.batch_size, n_windows))
+        tc = TrainConfig(steps=steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(args.warmup, steps),
+                         seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
+                         val_episodes=args.val_episodes, device=resolve_device(args.device))
+    except (DatasetError, ValueError) as e:
+        print(f"fp-train: error: {e}", file=sys.stderr)
+        return 2
+    task = args.task or data.attrs.get("task", "unknown")
+    obs_meta = data.attrs.get("observation", {})
+    try:
+        result = train(data, config, tc, args.out, task=task, obs_meta=obs_meta, resume=args.resume,
+                       progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"fp-train: interrupted; resume with the same command plus --resume", file=sys.stderr)
+        return 130
+    val = f"{result.val_mse:.4g}" if result.val_mse is not None and not math.isnan(result.val_mse) else "n/a"
+    print(f"fp-train: {task} {args.method} preset={args.preset} steps={result.steps} "
+          f"time={result.seconds:.0f}s ({result.steps / max(result.seconds, 1e-9):.2f} steps/s) "
+          f"loss={result.final_loss:.3g} held-out action MSE={val} -> {result.path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+import dataclasses
+
+import pytest
+
+from flowpolicy.policy.config import PRESETS, PolicyConfig, PolicySpec, make_config
+from flowpolicy.policy.policy import Policy
+
+
+def test_paper_preset_parameter_count_matches_reference():
+    policy = Policy(make_config("paper", n_points=512, state_dim=9, action_dim=4))
+    total = sum(p.numel() for p in policy.parameters())
+    unet = sum(p.numel() for p in policy.unet.parameters())
+    assert abs(total - 255.1e6) / 255.1e6 < 0.005
+    assert abs(unet - 255.07e6) / 255.07e6 < 0.001
+    assert sum(p.numel() for p in policy.encoder.points.parameters()) == 59072
+    assert sum(p.numel() for p in policy.encoder.state.parameters()) == 4800
+
+
+def test_executed_slice_matches_reference():
+    spec = PolicySpec(n_points=512, state_dim=9, action_dim=4)  # horizon 4, n_obs 2, n_action 4
+    assert spec.executed_steps == 3  # actions[:, 1:5] of a length-4 horizon
+    assert PolicySpec(512, 9, 4, horizon=16, n_obs_steps=2, n_action_steps=8).executed_steps == 8
+
+
+def test_config_json_round_trip():
+    cfg = make_config("cpu-small", n_points=512, state_dim=9, action_dim=4, method="ddim", target="stopgrad")
+    assert PolicyConfig.from_json(cfg.to_json()) == cfg
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"n_points": 0}, "n_points"),
+    ({"n_obs_steps": 5}, "n_obs_steps"),
+    ({"state_dim": 2.5}, "state_dim"),
+])
+def test_spec_validation(kwargs, match):
+    base = {"n_points": 512, "state_dim": 9, "action_dim": 4}
+    with pytest.raises(ValueError, match=match):
+        PolicySpec(**{**base, **kwargs})
+
+
+def test_unknown_preset_and_method_are_refused():
+    with pytest.raises(ValueError, match="unknown preset"):
+        make_config("huge", n_points=1, state_dim=1, action_dim=1)
+    with pytest.raises(ValueError, match="method"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, method="diffusion")
+    with pytest.raises(ValueError, match="target"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, target="slow")
+
+
+def test_configs_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["paper"].kernel_size = 3

@@ -1,0 +1,46 @@
+import torch
+
+from flowpolicy.policy.config import PRESETS, make_config
+from flowpolicy.policy.encoder import ObsEncoder, PointEncoder
+from flowpolicy.policy.policy import Policy
+from flowpolicy.policy.unet import ConditionalUnet1D
+
+
+def test_shapes_through_every_module():
+    net = PRESETS["tiny"]
+    enc = ObsEncoder(net, state_dim=9)
+    cond = enc(torch.randn(3, 2, 50, 3), torch.randn(3, 2, 9))
+    assert cond.shape == (3, 2 * net.obs_feature_dim)
+    unet = ConditionalUnet1D(4, cond.shape[1], net)
+    assert unet(torch.randn(3, 4, 4), torch.rand(3) * 99, cond).shape == (3, 4, 4)
+    policy = Policy(make_config("tiny", n_points=50, state_dim=9, action_dim=4))
+    assert policy.predict_action(torch.randn(3, 2, 50, 3), torch.randn(3, 2, 9)).shape == (3, 3, 4)
+    assert policy.predict_action(torch.randn(1, 2, 50, 3), torch.randn(1, 2, 9), num_steps=5).shape == (1, 3, 4)
+
+
+def test_paper_unet_level_lengths_at_horizon_4():
+    unet = ConditionalUnet1D(4, 256, PRESETS["paper"])
+    lengths = []
+    hooks = [m.register_forward_hook(lambda _m, _i, out: lengths.append(out.shape[-1]))
+             for m in [*[d[1] for d in unet.down_modules], unet.mid_modules[1], *[u[2] for u in unet.up_modules]]]
+    with torch.inference_mode():
+        unet(torch.randn(1, 4, 4), torch.zeros(1), torch.randn(1, 256))
+    for h in hooks:
+        h.remove()
+    assert lengths == [4, 2, 1, 1, 2, 4]
+
+
+def test_point_encoder_is_invariant_to_point_order():
+    torch.manual_seed(0)
+    enc = PointEncoder((16, 32), 8)
+    pts = torch.randn(2, 100, 3)
+    perm = torch.randperm(100)
+    assert torch.allclose(enc(pts), enc(pts[:, perm]), atol=1e-6)
+
+
+def test_gradients_reach_every_parameter():
+    policy = Policy(make_config("tiny", n_points=32, state_dim=9, action_dim=4))
+    terms = policy.compute_loss(torch.randn(4, 4, 32, 3), torch.randn(4, 4, 9), torch.randn(4, 4, 4))
+    terms.loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []

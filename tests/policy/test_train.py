@@ -1,0 +1,95 @@
+import numpy as np
+import pytest
+import torch
+
+from flowpolicy.policy import train_cli
+from flowpolicy.policy.checkpoint import load_checkpoint
+from flowpolicy.policy.config import make_config
+from flowpolicy.policy.dataset import read_dataset
+from flowpolicy.policy.train import TrainConfig, _batch_rows, cosine_with_warmup, train
+from tests.helpers import make_toy_dataset
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return make_toy_dataset(tmp_path_factory.mktemp("data") / "toy.zarr", episodes=4, length=30, n_points=32)
+
+
+def test_fp_train_end_to_end_writes_a_loadable_checkpoint(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    rc = train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "30",
+                         "--batch-size", "16", "--eval-every", "10", "--no-progress", "--n-points", "16"])
+    assert rc == 0
+    line = capsys.readouterr().out
+    assert "steps=30" in line and "held-out action MSE=" in line
+    ck = load_checkpoint(out)
+    assert ck.task == "toy" and ck.spec.n_points == 16 and ck.raw_state is not None
+    assert ck.provenance["steps_done"] == 30 and len(ck.provenance["data_hash"]) == 64
+    with torch.inference_mode():
+        a = ck.policy.predict_action(torch.randn(1, 2, 16, 3), torch.randn(1, 2, 9))
+    assert a.shape == (1, 3, 4) and torch.isfinite(a).all()
+
+
+def test_fp_train_trains_the_ddim_baseline(toy, tmp_path):
+    out = tmp_path / "d.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--method", "ddim",
+                           "--epochs", "1", "--batch-size", "32", "--no-progress"]) == 0
+    assert load_checkpoint(out).method == "ddim"
+
+
+def test_fp_train_bad_inputs(toy, tmp_path, capsys):
+    assert train_cli.main(["--data", str(tmp_path / "x.zarr"), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "no such dataset" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), "--n-points", "999"]) == 2
+    assert "exceeds" in capsys.readouterr().err
+
+
+def _weights(path):
+    return load_checkpoint(path).policy.state_dict()
+
+
+def test_training_is_deterministic_and_resume_continues_exactly(toy, tmp_path):
+    data = read_dataset(toy)
+    cfg = make_config("tiny", n_points=32, state_dim=9, action_dim=4)
+    full = TrainConfig(steps=12, batch_size=16, warmup_steps=2, ckpt_every=6, eval_every=6)
+    a = train(data, cfg, full, tmp_path / "a.pt", task="toy", progress=False)
+    b = train(data, cfg, full, tmp_path / "b.pt", task="toy", progress=False)
+    wa, wb = _weights(a.path), _weights(b.path)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # A 12-step run killed at step 8 (state saved at step 6), then resumed: the same weights.
+    often = TrainConfig(steps=12, batch_size=16, warmup_steps=2, ckpt_every=6, eval_every=1)
+    with pytest.raises(_Killed):
+        train(data, cfg, often, tmp_path / "c.pt", task="toy", progress=False, on_eval=_kill_at(8))
+    c = train(data, cfg, full, tmp_path / "c.pt", task="toy", progress=False, resume=True)
+    wc = _weights(c.path)
+    assert c.steps == 12
+    assert all(torch.allclose(wa[k], wc[k], atol=1e-6) for k in wa)
+
+
+class _Killed(Exception):
+    pass
+
+
+def _kill_at(step):
+    def hook(s, _policy):
+        if s == step:
+            raise _Killed
+    return hook
+
+
+def test_resume_refuses_a_different_config(toy, tmp_path):
+    data = read_dataset(toy)
+    tc = TrainConfig(steps=2, batch_size=8, warmup_steps=0, ckpt_every=1, eval_every=1)
+    train(data, make_config("tiny", n_points=32, state_dim=9, action_dim=4), tc, tmp_path / "m.pt", task="t", progress=False)
+    with pytest.raises(ValueError, match="different config"):
+        train(data, make_config("tiny", n_points=32, state_dim=9, action_dim=4, method="ddim"), tc,
+              tmp_path / "m.pt", task="t", progress=False, resume=True)
+
+
+def test_schedule_and_batches():
+    assert cosine_with_warmup(0, 10, 100) == 0 and cosine_with_warmup(10, 10, 100) == 1
+    assert cosine_with_warmup(100, 10, 100) == pytest.approx(0, abs=1e-12)
+    rows = torch.cat([_batch_rows(s, 40, 8, 0) for s in range(5)])
+    assert sorted(rows.tolist()) == list(range(40))  # one epoch covers every window once
+    assert torch.equal(_batch_rows(7, 40, 8, 0), _batch_rows(7, 40, 8, 0))
+    assert not np.array_equal(_batch_rows(5, 40, 8, 0).numpy(), _batch_rows(5, 40, 8, 1).numpy())
