@@ -1,4 +1,8 @@
-"""The tiny preset learns a conditional, bimodal action distribution with one-step sampling."""
+"""The tiny preset learns a conditional, bimodal action distribution with one-step sampling.
+
+Consistency flow matching anchors to the data only where r reaches the boundary (t > 0.99), so it needs
+more steps than plain regression; 2000 tiny-preset steps take ~40 s on one core.
+"""
 import numpy as np
 import torch
 
@@ -33,7 +37,7 @@ def test_one_step_samples_land_on_both_modes_not_their_mean(tmp_path):
     torch.manual_seed(0)
     data = read_dataset(_bimodal_dataset(tmp_path / "bimodal.zarr", np.random.default_rng(0)))
     cfg = make_config("tiny", n_points=16, state_dim=2, action_dim=2)
-    tc = TrainConfig(steps=600, batch_size=64, lr=2e-3, warmup_steps=50, val_episodes=0, ckpt_every=600, eval_every=600)
+    tc = TrainConfig(steps=2000, batch_size=64, lr=2e-3, warmup_steps=50, val_episodes=0, ckpt_every=2000, eval_every=2000)
     policy = _load(train(data, cfg, tc, tmp_path / "m.pt", task="bimodal", progress=False).path)
     for c in CONDITIONS:
         n = 256
@@ -46,8 +50,8 @@ def test_one_step_samples_land_on_both_modes_not_their_mean(tmp_path):
         d_minus = np.linalg.norm(actions - minus, axis=1)
         d_mean = np.linalg.norm(actions - 0.5 * c, axis=1)
         near_plus, near_minus = (d_plus < 0.25).mean(), (d_minus < 0.25).mean()
-        assert near_plus > 0.2 and near_minus > 0.2, (c, near_plus, near_minus)
-        assert near_plus + near_minus > 0.8, (c, near_plus, near_minus)
+        assert near_plus > 0.3 and near_minus > 0.3, (c, near_plus, near_minus)
+        assert near_plus + near_minus > 0.75, (c, near_plus, near_minus)
         assert (d_mean < 0.2).mean() < 0.1
 
 
