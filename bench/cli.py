@@ -37,6 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
     nfe.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     nfe.add_argument("--json")
 
+    gpu = sub.add_parser("gpu", help="paper-size net on CUDA: eager / folded / CUDA graph / bf16")
+    gpu.add_argument("--preset", default="paper")
+    gpu.add_argument("--points", type=int, default=512)
+    gpu.add_argument("--runs", type=int, default=100)
+    gpu.add_argument("--json")
+
     tr = sub.add_parser("train", help="training-loop steps/s of the CPU presets")
     tr.add_argument("--presets", default="cpu-small,cpu-base")
     tr.add_argument("--points", type=int, default=512)
@@ -51,12 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if getattr(args, "device", "cpu") == "cuda" and not torch.cuda.is_available():
-        print("fp-bench: error: --device cuda but no CUDA device is available", file=sys.stderr)
+    wants_cuda = getattr(args, "device", "cpu") == "cuda" or args.cmd == "gpu"
+    if wants_cuda and not torch.cuda.is_available():
+        print("fp-bench: error: CUDA requested but no CUDA device is available", file=sys.stderr)
         return 2
     if args.cmd == "nfe":
         from . import nfe
         result = nfe.run(args.preset, args.points, args.runs, args.device)
+    elif args.cmd == "gpu":
+        from . import gpu
+        result = gpu.run(args.preset, args.points, args.runs)
     elif args.cmd == "train":
         from . import train_speed
         result = train_speed.run(args.presets.split(","), args.points, args.batch_size, args.steps,

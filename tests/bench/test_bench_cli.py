@@ -1,6 +1,9 @@
 """Smoke runs of fp-bench subcommands on tiny settings: they run and write the documented JSON keys."""
 import json
 
+import pytest
+import torch
+
 from flowpolicy.bench import cli
 
 
@@ -25,9 +28,8 @@ def test_train_speed_runs_the_training_loop(tmp_path):
     assert all(r["steps_per_s"] > 0 for r in runs)
 
 
-def test_cuda_request_without_a_gpu_is_one_clear_error(capsys):
-    import torch
-    if torch.cuda.is_available():
-        return
-    assert cli.main(["nfe", "--device", "cuda"]) == 2
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on machines without a GPU")
+@pytest.mark.parametrize("argv", [["nfe", "--device", "cuda"], ["gpu"]])
+def test_cuda_request_without_a_gpu_is_one_clear_error(capsys, argv):
+    assert cli.main(argv) == 2
     assert "no CUDA device" in capsys.readouterr().err

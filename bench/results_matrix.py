@@ -1,0 +1,158 @@
+"""The declared run matrix of `fp-bench results`: which (task, method, training seed) runs make up the
+results table, the settings they share, where their files live, and the exact commands of each stage.
+
+A run's stages, each skipped when its output already exists (so the matrix resumes after an interruption,
+on another day or another machine):
+    collect  fp-collect  -> <work>/data/<task>.zarr          (demos + 1 held-out episode, shared by all runs)
+    train    fp-train    -> <work>/<task>/<method>-s<seed>.pt (resumes from its .state file)
+    eval     fp-eval     -> <work>/<task>/<method>-s<seed>.eval.json
+    record               -> <docs>/<task>__<method>__s<seed>.json (the committed result)
+and once per task the scripted expert on the same evaluation episodes -> <docs>/<task>__expert.json.
+"""
+from __future__ import annotations
+
+import shlex
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+TASKS = ("door-open", "assembly", "button-press-wall", "drawer-open", "hammer")
+METHODS = ("flowpolicy", "ddim")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What every run of one matrix shares: the same data, network, budget and evaluation episodes."""
+    preset: str = "cpu-small"
+    steps: int = 3000
+    batch_size: int = 64
+    n_points: int = 512
+    demos: int = 10                  # training demos; one more episode is collected and held out (learning curve)
+    demo_seed: int = 0
+    eval_seeds: tuple[int, ...] = (0, 1, 2)
+    episodes: int = 20               # per evaluation seed
+    max_steps: int | None = None     # episode length (None: the task family's, 200 for Metaworld)
+    eval_every: int = 250            # held-out action-MSE points of the learning curve
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "n_points", "demos", "episodes", "eval_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.eval_seeds:
+            raise ValueError("eval_seeds must not be empty")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["eval_seeds"] = list(self.eval_seeds)
+        return d
+
+
+@dataclass(frozen=True)
+class Run:
+    task: str
+    method: str
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.seed < 0:
+            raise ValueError(f"training seed must be >= 0, got {self.seed}")
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}__{self.method}__s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        return f"{self.task}/{self.method}/s{self.seed}"
+
+
+# The declared matrix: every task with both methods at training seed 0, and door-open repeated with seeds
+# 1 and 2 for a mean +- std over training seeds. Order = priority: a session that runs out of time leaves
+# the tail pending and a later `fp-bench results` picks it up.
+DECLARED: tuple[Run, ...] = (
+    Run("door-open", "flowpolicy", 0), Run("door-open", "ddim", 0),
+    *(Run(t, m, 0) for t in TASKS[1:] for m in METHODS),
+    Run("door-open", "flowpolicy", 1), Run("door-open", "flowpolicy", 2),
+    Run("door-open", "ddim", 1), Run("door-open", "ddim", 2),
+)
+
+# Shipped checkpoints: run -> path under the repository root (EMA weights only, <= 20 MB).
+SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-open.pt"}
+
+
+def parse_run(text: str) -> Run:
+    """"door-open/flowpolicy/s0" or "door-open/ddim/1" or "door-open/ddim" (seed 0) -> Run."""
+    parts = text.strip().split("/")
+    if len(parts) not in (2, 3) or not all(parts):
+        raise ValueError(f"bad run {text!r}: use TASK/METHOD[/sSEED], e.g. door-open/flowpolicy/s0")
+    seed = 0
+    if len(parts) == 3:
+        s = parts[2][1:] if parts[2].startswith("s") else parts[2]
+        if not s.isdigit():
+            raise ValueError(f"bad run {text!r}: the seed must be an integer, e.g. s0")
+        seed = int(s)
+    return Run(parts[0], parts[1], seed)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where a matrix keeps its files: `work` (large, not committed) and `docs` (the committed JSONs)."""
+    work: Path
+    docs: Path
+    report: Path
+    extra: dict = field(default_factory=dict)
+
+    def dataset(self, task: str) -> Path:
+        return self.work / "data" / f"{task}.zarr"
+
+    def ckpt(self, run: Run) -> Path:
+        return self.work / run.task / f"{run.method}-s{run.seed}.pt"
+
+    def eval_json(self, run: Run) -> Path:
+        return self.work / run.task / f"{run.method}-s{run.seed}.eval.json"
+
+    def expert_eval_json(self, task: str, seed: int) -> Path:
+        return self.work / task / f"expert-seed{seed}.eval.json"
+
+    def result(self, run: Run) -> Path:
+        return self.docs / f"{run.key}.json"
+
+    def expert_result(self, task: str) -> Path:
+        return self.docs / f"{task}__expert.json"
+
+
+def collect_argv(task: str, s: Settings, lay: Layout) -> list[str]:
+    argv = ["--task", task, "--episodes", str(s.demos + 1), "--out", str(lay.dataset(task)),
+            "--seed", str(s.demo_seed), "--n-points", str(s.n_points), "--no-progress"]
+    return argv + (["--max-steps", str(s.max_steps)] if s.max_steps else [])
+
+
+def train_argv(run: Run, s: Settings, lay: Layout) -> list[str]:
+    # --val-episodes 1: the last collected episode is held out, so exactly `demos` episodes are trained on.
+    return ["--data", str(lay.dataset(run.task)), "--out", str(lay.ckpt(run)), "--preset", s.preset,
+            "--method", run.method, "--steps", str(s.steps), "--batch-size", str(s.batch_size),
+            "--seed", str(run.seed), "--n-points", str(s.n_points), "--val-episodes", "1",
+            "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--no-progress", "--resume"]
+
+
+def eval_argv(run: Run, s: Settings, lay: Layout) -> list[str]:
+    argv = ["--ckpt", str(lay.ckpt(run)), "--task", run.task, "--episodes", str(s.episodes),
+            "--seeds", ",".join(map(str, s.eval_seeds)), "--json", str(lay.eval_json(run)), "--no-progress"]
+    return argv + (["--max-steps", str(s.max_steps)] if s.max_steps else [])
+
+
+def expert_argv(task: str, seed: int, s: Settings, lay: Layout) -> list[str]:
+    argv = ["--tasks", task, "--episodes", str(s.episodes), "--seed", str(seed),
+            "--json", str(lay.expert_eval_json(task, seed))]
+    return argv + (["--max-steps", str(s.max_steps)] if s.max_steps else [])
+
+
+def shell(prog: str, argv: list[str]) -> str:
+    """The command line a user would type for one stage."""
+    return " ".join(shlex.quote(x) for x in [*prog.split(), *argv])
+
+
+def with_overrides(s: Settings, **kw) -> Settings:
+    return replace(s, **{k: v for k, v in kw.items() if v is not None})

@@ -1,0 +1,165 @@
+"""Rebuilds docs/RESULTS.md and its learning-curve PNG from the committed result JSONs alone.
+
+Rows: one per finished (task, method, training seed) run; success is the mean +- std of the per-seed
+success rates over the evaluation seeds (20 episodes each), from the fixed final EMA checkpoint. Runs of
+the declared matrix without a JSON are listed as pending, with the command that runs them.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from .results_matrix import Layout, Run, Settings
+
+METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
+
+
+def load_results(docs: Path) -> tuple[dict[Run, dict], dict[str, dict]]:
+    runs, experts = {}, {}
+    for path in sorted(docs.glob("*.json")):
+        rec = json.loads(path.read_text())
+        if rec.get("method") == "expert":
+            experts[rec["task"]] = rec
+        elif rec.get("method") in ("flowpolicy", "ddim"):
+            runs[Run(rec["task"], rec["method"], rec["train_seed"])] = rec
+    return runs, experts
+
+
+def _pct(mean: float, std: float) -> str:
+    return f"{100 * mean:.1f} +- {100 * std:.1f}"
+
+
+def _seeds(rec: dict) -> str:
+    return " / ".join(f"{100 * v:.0f}" for v in rec["success_per_seed"].values())
+
+
+def plot(results: dict[Run, dict], path: Path) -> bool:
+    """Held-out action MSE of the EMA policy vs training step, one line per run; False if no history."""
+    curves = [(r, rec["history"]) for r, rec in results.items() if any("val_mse" in h for h in rec.get("history", []))]
+    if not curves:
+        return False
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r.task for r, _ in curves})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for r, hist in sorted((c for c in curves if c[0].task == task), key=lambda c: (c[0].method, c[0].seed)):
+            pts = [(h["step"], h["val_mse"]) for h in hist if "val_mse" in h]
+            ax.plot(*zip(*pts), label=f"{r.method} s{r.seed}", linestyle="-" if r.method == "flowpolicy" else "--")
+        ax.set_yscale("log")
+        ax.set_title(task)
+        ax.set_xlabel("training step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("held-out action MSE (EMA policy)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
+    """Per task: each method's mean over its finished training seeds, beside the expert."""
+    import numpy as np
+    lines = ["| task | FlowPolicy (NFE 1) | DDIM (NFE 10) | scripted expert |", "|---|---|---|---|"]
+    means: dict[str, list[float]] = {"flowpolicy": [], "ddim": []}
+    for task in tasks:
+        cells = []
+        for method in ("flowpolicy", "ddim"):
+            vals = [rec["success_mean"] for r, rec in results.items() if r.task == task and r.method == method]
+            if not vals:
+                cells.append("pending")
+                continue
+            if len(vals) > 1:
+                cells.append(f"{100 * np.mean(vals):.1f} +- {100 * np.std(vals):.1f} ({len(vals)} training seeds)")
+            else:
+                cells.append(f"{100 * vals[0]:.1f}")
+            means[method].append(float(np.mean(vals)))
+        ex = experts.get(task)
+        cells.append(f"{100 * ex['success_mean']:.1f}" if ex else "pending")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    for method in ("flowpolicy", "ddim"):
+        if means[method]:
+            n = len(means[method])
+            lines.append(f"\nMean success of {METHOD_NAMES[method]} over the {n} finished task(s): "
+                         f"**{100 * np.mean(means[method]):.1f}%**" + ("" if n == len(tasks) else
+                                                                         f" ({len(tasks) - n} task(s) pending)"))
+    return lines
+
+
+def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None) -> Path:
+    results, experts = load_results(lay.docs)
+    png = lay.report.with_name("results_learning_curves.png")
+    has_plot = plot(results, png)
+    tasks = list(dict.fromkeys([r.task for r in declared] + [r.task for r in results]))
+    out = ["# Results", "",
+           "FlowPolicy (one consistency-flow step) against the DDIM baseline (10 denoising steps) on the same network, "
+           "the same demonstrations and the same step budget, trained and evaluated on this CPU. "
+           "Rebuilt by `fp-bench results` from `docs/results/*.json`.", "",
+           "## Protocol", "",
+           f"- Data: {s.demos} scripted-expert demos per task (`fp-collect`, demo layout stream, seed {s.demo_seed}), "
+           f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud.",
+           f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW, EMA; the same for "
+           "both methods.",
+           f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
+           f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "
+           "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
+           "set at any step. Success is given as mean +- std (ddof 0) of the per-seed rates, in percent. "
+           "The scripted expert runs the same episodes.",
+           "- Nothing was tuned on the evaluation episodes. The paper's protocol figure (mean of the top-5 evaluations "
+           "during training) was not computed: it needs periodic evaluations during training that this CPU budget did "
+           "not allow; only the fixed final-checkpoint figure is reported.",
+           "- Inference ms: median wall time of one policy call (observation history -> action chunk) at batch 1 inside "
+           "`fp-eval`, 1 torch thread, on the shared machine below.", ""]
+    out += ["## Summary (success %, fixed final checkpoint)", ""] + _summary_lines(results, experts, tasks) + [""]
+    out += ["## Every run", "",
+            "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per seed 0/1/2 | "
+            "inference ms (p50) | training time | steps |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(results, key=lambda r: (tasks.index(r.task) if r.task in tasks else 99, r.method, r.seed)):
+        rec = results[r]
+        out.append(f"| {r.task} | {METHOD_NAMES[r.method]} | {r.seed} | {rec['nfe']} | "
+                   f"{_pct(rec['success_mean'], rec['success_std'])} ({rec['successes']}/{rec['episodes']}) | "
+                   f"{_seeds(rec)} | {rec['inference_ms']['p50']:.1f} | {rec['train_seconds'] / 60:.1f} min | {rec['steps']} |")
+    for task in tasks:
+        if task in experts:
+            ex = experts[task]
+            out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - |")
+    pending = [r for r in declared if r not in results]
+    out += ["", "## Pending runs", ""]
+    if pending:
+        out += ["Declared in `bench/results_matrix.py` but not run yet; `fp-bench results` runs them (resumable):", ""]
+        out += [f"- `{r.label}`: `fp-bench results --runs {r.label}`" for r in pending]
+    else:
+        out.append("None: every declared run has a result.")
+    if has_plot:
+        out += ["", "## Learning curves", "",
+                f"![held-out action MSE vs training step]({os.path.relpath(png, lay.report.parent)})", "",
+                "Action MSE of the EMA policy's samples on the held-out demo episode, every "
+                f"{s.eval_every} steps (the consistency loss itself is ~1e-5 by construction and says little)."]
+    if shipped:
+        out += ["", "## Shipped checkpoints", ""]
+        for r, p in shipped.items():
+            if r in results:
+                out.append(f"- `{p}`: run `{r.label}` (EMA weights; provenance, commands and evaluation inside the "
+                           f"file's header; source sha256 `{results[r]['checkpoint']['sha256'][:16]}...`)")
+    out += ["", "## Reproduce", "", "Everything above, resumably: `fp-bench results` (or `bench/results.sh`). "
+            "Each row's own commands:", ""]
+    for r in sorted(results, key=lambda r: (r.task, r.method, r.seed)):
+        c = results[r]["commands"]
+        out += [f"**{r.label}**", "```", c["collect"], c["train"], c["eval"], "```"]
+    for task in sorted(experts):
+        out += [f"**{task}/expert**", "```", *experts[task]["commands"]["eval"], "```"]
+    machines = {json.dumps(rec["machine"].get("cpu")): rec["machine"] for rec in results.values()}
+    if machines:
+        out += ["", "## Machine", ""]
+        for m in machines.values():
+            out.append(f"- {m['cpu']}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
+                       f"GPU: {m['gpu'] or 'none'}. The machine was shared with other jobs while these runs trained and "
+                       "evaluated, so training times and latencies are upper bounds of what it does idle.")
+    lay.report.parent.mkdir(parents=True, exist_ok=True)
+    lay.report.write_text("\n".join(out) + "\n")
+    return lay.report
