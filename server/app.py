@@ -1,0 +1,191 @@
+"""Assembles a running policy server: grpc.aio server, servicer, health, reflection, TLS, auth
+and the Prometheus endpoint, over an Engine of already loaded (and warmed) models.
+
+    server = PolicyServer(models, ServeOptions(port=0, metrics_port=0))
+    await server.start()            # health SERVING once this returns; server.port is bound
+    ...
+    await server.stop()             # NOT_SERVING, drain in-flight within options.grace, stop
+
+`BackgroundServer` runs the same thing on its own event loop thread (tests, benchmarks).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from flowpolicy.server.auth import BearerTokenInterceptor
+from flowpolicy.server.engine import BatchingOptions, Engine
+from flowpolicy.server.metrics import ServerMetrics
+from flowpolicy.server.models import ServedModel
+from flowpolicy.server.servicer import PolicyServicer
+from flowpolicy.v1 import policy_pb2 as pb
+from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name  # flowpolicy.v1.PolicyService
+
+
+class ServeError(RuntimeError):
+    """A server that cannot start (bad TLS files, port in use); str() is one line."""
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    host: str = "127.0.0.1"
+    port: int = 50051            # 0 = any free port (PolicyServer.port tells which)
+    metrics_port: int = 9090     # 0 = any free port; -1 = no /metrics endpoint
+    batching: BatchingOptions = BatchingOptions()
+    grace: float = 10.0          # seconds to answer in-flight requests on shutdown
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    tls_client_ca: str | None = None  # require and verify client certificates (mTLS)
+    auth_tokens: tuple[str, ...] = ()
+
+
+def _read_pem(path: str, what: str) -> bytes:
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ServeError(f"{what} {path}: cannot read ({e.strerror or type(e).__name__})") from None
+    if b"-----BEGIN" not in data:
+        raise ServeError(f"{what} {path}: not a PEM file")
+    return data
+
+
+def server_credentials(opts: ServeOptions) -> grpc.ServerCredentials | None:
+    if not (opts.tls_cert or opts.tls_key or opts.tls_client_ca):
+        return None
+    if not (opts.tls_cert and opts.tls_key):
+        raise ServeError("TLS needs both --tls-cert and --tls-key")
+    cert = _read_pem(opts.tls_cert, "--tls-cert")
+    key = _read_pem(opts.tls_key, "--tls-key")
+    ca = _read_pem(opts.tls_client_ca, "--tls-client-ca") if opts.tls_client_ca else None
+    return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
+
+
+class PolicyServer:
+    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions()):
+        self.options = options
+        self.models = dict(models)
+        self.metrics = ServerMetrics()
+        self.port: int | None = None
+        self.metrics_port: int | None = None
+        self.engine: Engine | None = None
+        self._server: grpc.aio.Server | None = None
+        self._health: health.aio.HealthServicer | None = None
+        self.servicer: PolicyServicer | None = None
+
+    async def start(self) -> None:
+        opts = self.options
+        creds = server_credentials(opts)  # before binding anything: bad files fail fast
+        self.engine = Engine(self.models, opts.batching, self.metrics)
+        self.servicer = PolicyServicer(self.engine, self.metrics)
+        interceptors = [BearerTokenInterceptor(list(opts.auth_tokens))] if opts.auth_tokens else []
+        self._server = grpc.aio.server(interceptors=interceptors, options=[
+            ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
+            ("grpc.keepalive_time_ms", 30_000),  # find clients that vanished without closing TCP
+            ("grpc.keepalive_timeout_ms", 10_000),
+            ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
+            ("grpc.keepalive_permit_without_calls", 1),
+        ])
+        pb_grpc.add_PolicyServiceServicer_to_server(self.servicer, self._server)
+        self._health = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self._health, self._server)
+        reflection.enable_server_reflection(
+            (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self._server)
+        addr = f"{opts.host}:{opts.port}"
+        try:
+            port = (self._server.add_secure_port(addr, creds) if creds
+                    else self._server.add_insecure_port(addr))
+        except RuntimeError:
+            port = 0
+        if not port:
+            raise ServeError(f"cannot listen on {addr} (address in use or not available)")
+        self.port = port
+        self.engine.start()
+        await self._server.start()
+        if opts.metrics_port >= 0:
+            try:
+                self.metrics_port = self.metrics.serve_http(opts.host, opts.metrics_port)
+            except OSError as e:
+                await self._server.stop(0)
+                self.engine.stop()
+                raise ServeError(f"cannot serve /metrics on {opts.host}:{opts.metrics_port} ({e.strerror})") from None
+        for service in ("", SERVICE_NAME):
+            await self._health.set(service, health_pb2.HealthCheckResponse.SERVING)
+        log.info("serving %s on %s:%d", ", ".join(self.models), opts.host, self.port)
+
+    async def stop(self, grace: float | None = None) -> bool:
+        """Drain then stop; True if every in-flight request was answered within the grace period."""
+        grace = self.options.grace if grace is None else grace
+        if self._server is None:
+            return True
+        t0 = time.monotonic()
+        await self._health.enter_graceful_shutdown()  # NOT_SERVING for every service, watchers told
+        self.engine.begin_drain()
+        self.servicer.begin_drain()
+        drained = await self.engine.wait_idle(grace)
+        await self._server.stop(max(0.0, grace - (time.monotonic() - t0)))
+        self.engine.stop()
+        self.metrics.close()
+        self._server = None
+        return drained
+
+    async def wait_for_termination(self) -> None:
+        if self._server is not None:
+            await self._server.wait_for_termination()
+
+
+class BackgroundServer:
+    """A PolicyServer on its own event-loop thread: `with BackgroundServer(models, opts) as s:`."""
+
+    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions()):
+        self.server = PolicyServer(models, options)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="policy-server", daemon=True)
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    @property
+    def address(self) -> str:
+        return f"{self.server.options.host}:{self.server.port}"
+
+    @property
+    def metrics_port(self) -> int | None:
+        return self.server.metrics_port
+
+    def start(self) -> "BackgroundServer":
+        self._thread.start()
+        try:
+            asyncio.run_coroutine_threadsafe(self.server.start(), self._loop).result(60)
+        except BaseException:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+            raise
+        return self
+
+    def stop(self, grace: float | None = None) -> bool:
+        try:
+            return asyncio.run_coroutine_threadsafe(self.server.stop(grace), self._loop).result(120)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+
+    def __enter__(self) -> "BackgroundServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop(grace=1.0)

@@ -1,0 +1,192 @@
+"""fp-serve: serve FlowPolicy checkpoints over gRPC with dynamic batching.
+
+    fp-serve --ckpt door.pt --ckpt runs/assembly.pt=assembly --port 50051 --metrics-port 9090
+
+Every checkpoint is loaded, validated and warmed up before health reports SERVING; a bad path
+or file is one line on stderr and exit code 2. SIGTERM / SIGINT: health NOT_SERVING, in-flight
+requests answered within --grace seconds, exit 0 (a second signal stops at once).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import re
+import signal
+import sys
+from pathlib import Path
+
+from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions
+from flowpolicy.server.auth import TokenFileError, read_tokens
+from flowpolicy.server.engine import BatchingOptions
+
+log = logging.getLogger("fp-serve")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
+class UsageError(Exception):
+    """A user error at startup: printed as one line, exit code 2."""
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _non_negative_float(text: str) -> float:
+    v = float(text)
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fp-serve", description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", action="append", required=True, metavar="PATH[=NAME]",
+                   help="checkpoint to serve (repeatable); the model name defaults to the file stem")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0 for all interfaces)")
+    p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
+    p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--max-batch-size", type=_positive_int, default=32)
+    p.add_argument("--max-delay-ms", type=_non_negative_float, default=2.0,
+                   help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
+    p.add_argument("--max-queue", type=_positive_int, default=256,
+                   help="queued requests per model before RESOURCE_EXHAUSTED")
+    p.add_argument("--grace", type=_non_negative_float, default=10.0, help="seconds to drain on SIGTERM")
+    p.add_argument("--tls-cert", help="PEM server certificate (enables TLS)")
+    p.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    p.add_argument("--tls-client-ca", help="PEM CA bundle: require client certificates signed by it (mTLS)")
+    p.add_argument("--auth-token-file", help="require 'authorization: Bearer <token>' (one token per line)")
+    p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="also serve over zenoh, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--ready-file", help='write {"port": .., "metrics_port": ..} here once serving')
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def parse_ckpt_arg(arg: str) -> tuple[Path, str]:
+    """'path' or 'path=name' -> (path, name); a '=' suffix counts as a name only if it looks like one."""
+    path, sep, name = arg.rpartition("=")
+    if sep and path and _NAME.match(name):
+        return Path(path), name
+    p = Path(arg)
+    return p, p.stem
+
+
+def load_models(ckpts: list[str], device: str, max_batch_size: int) -> dict:
+    """Load, validate and warm every checkpoint; UsageError (one line) on the first bad one."""
+    from flowpolicy.policy.checkpoint import CheckpointError
+    from flowpolicy.server.models import ServedModel, resolve_device
+
+    try:
+        device = resolve_device(device)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    wanted: dict[str, tuple[str, Path]] = {}
+    for arg in ckpts:  # cheap checks of every argument before the (slow) loading
+        path, name = parse_ckpt_arg(arg)
+        if not _NAME.match(name):
+            raise UsageError(f"--ckpt {arg}: model name {name!r} must match {_NAME.pattern} (use PATH=NAME)")
+        if name in wanted:
+            raise UsageError(f"--ckpt {arg}: a model named {name!r} is already served (use PATH=NAME)")
+        if not path.is_file():
+            raise UsageError(f"--ckpt {arg}: no such checkpoint file: {path}")
+        wanted[name] = (arg, path)
+    models = {}
+    for name, (arg, path) in wanted.items():
+        try:
+            model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size)
+            warm_s = model.warm_up()
+        except CheckpointError as e:
+            raise UsageError(f"--ckpt {arg}: {e}") from None
+        except (ValueError, RuntimeError) as e:
+            raise UsageError(f"--ckpt {arg}: cannot run this checkpoint on {device}: {str(e).splitlines()[0]}") from None
+        d = model.description
+        log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, warm-up %.2fs",
+                 name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
+                 d.version, warm_s)
+        models[name] = model
+    return models
+
+
+def _write_ready(path: str, port: int, metrics_port: int | None) -> None:
+    tmp = Path(path + ".tmp")
+    tmp.write_text(json.dumps({"port": port, "metrics_port": metrics_port}))
+    os.replace(tmp, path)  # atomic: a waiting test never reads half a file
+
+
+async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> None:
+    server = PolicyServer(models, opts)
+    await server.start()
+    zenoh = None
+    if args.zenoh_listen:
+        # Contract for the zenoh transport module: start(engine, metrics, endpoint) -> object with
+        # async close(); it shares the engine (and so the batchers) with the gRPC servicer.
+        from flowpolicy.server import zenoh_transport
+        zenoh = await zenoh_transport.start(server.engine, server.metrics, args.zenoh_listen)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    signals = 0
+
+    def on_signal(sig: int) -> None:
+        nonlocal signals
+        signals += 1
+        if signals > 1:  # second signal: stop without waiting
+            log.warning("second %s: stopping now", signal.Signals(sig).name)
+            os._exit(1)
+        log.info("%s: draining (grace %.1fs)", signal.Signals(sig).name, opts.grace)
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, on_signal, sig)
+    metrics = f", metrics on {opts.host}:{server.metrics_port}/metrics" if server.metrics_port else ""
+    print(f"fp-serve: serving {', '.join(models)} on {opts.host}:{server.port}{metrics}", flush=True)
+    if args.ready_file:
+        _write_ready(args.ready_file, server.port, server.metrics_port)
+    try:
+        await stop.wait()
+    finally:
+        if args.ready_file:
+            Path(args.ready_file).unlink(missing_ok=True)
+        if zenoh is not None:
+            await zenoh.close()
+        drained = await server.stop(opts.grace)
+        log.info("stopped (%s)", "all in-flight requests answered" if drained else "grace period ran out")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    try:
+        if not 0 <= args.port <= 65535:
+            raise UsageError(f"--port {args.port}: expected 0..65535")
+        if not -1 <= args.metrics_port <= 65535:
+            raise UsageError(f"--metrics-port {args.metrics_port}: expected -1..65535")
+        if args.zenoh_listen:
+            import importlib.util
+            if importlib.util.find_spec("flowpolicy.server.zenoh_transport") is None:
+                raise UsageError("--zenoh-listen: this build has no zenoh transport")
+        tokens = tuple(read_tokens(args.auth_token_file)) if args.auth_token_file else ()
+        opts = ServeOptions(
+            host=args.host, port=args.port, metrics_port=args.metrics_port,
+            batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue),
+            grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
+            auth_tokens=tokens)
+        from flowpolicy.server.app import server_credentials
+        server_credentials(opts)  # check TLS files before the (slow) model loading
+        models = load_models(args.ckpt, args.device, args.max_batch_size)
+        asyncio.run(serve(models, opts, args))
+    except (UsageError, TokenFileError, ServeError) as e:
+        print(f"fp-serve: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""Typed serving errors: each carries the gRPC status code a client receives and one clear line.
+
+The engine, codec and batcher raise these; the transports (gRPC servicer, zenoh) map them to
+their own status encoding. Anything else escaping a request is a server bug: it is logged with
+its traceback on the server and the client sees INTERNAL with a short message, never the trace.
+"""
+
+from __future__ import annotations
+
+import grpc
+
+
+class ServingError(Exception):
+    """A request-level failure with a gRPC status code and a one-line message."""
+
+    code: grpc.StatusCode = grpc.StatusCode.INTERNAL
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class InvalidArgument(ServingError):
+    """A malformed request; the message names the field and the expected value."""
+
+    code = grpc.StatusCode.INVALID_ARGUMENT
+
+    def __init__(self, field: str, expected: str, got: str | None = None):
+        msg = f"{field}: expected {expected}" + (f", got {got}" if got is not None else "")
+        super().__init__(msg)
+        self.field = field
+        self.expected = expected
+        self.got = got
+
+
+class NotFound(ServingError):
+    code = grpc.StatusCode.NOT_FOUND
+
+
+class ResourceExhausted(ServingError):
+    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+class DeadlineExceeded(ServingError):
+    code = grpc.StatusCode.DEADLINE_EXCEEDED
+
+
+class Unavailable(ServingError):
+    code = grpc.StatusCode.UNAVAILABLE
+
+
+class Cancelled(ServingError):
+    code = grpc.StatusCode.CANCELLED
+
+
+class InternalError(ServingError):
+    code = grpc.StatusCode.INTERNAL

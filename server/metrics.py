@@ -1,0 +1,107 @@
+"""Prometheus metrics of fp-serve (names and labels: docs/CONTRACTS.md).
+
+Each server owns its own CollectorRegistry (several servers can live in one test process).
+Latency histograms are in seconds with buckets from 0.25 ms to 1 s: the client library's
+defaults start at 5 ms, coarser than a whole one-step inference.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+if TYPE_CHECKING:
+    from flowpolicy.server.batcher import DynamicBatcher
+    from flowpolicy.server.models import ModelDescription
+
+LATENCY_BUCKETS = (0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01,
+                   0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+NO_MODEL = "none"  # model label of requests refused before a served model was resolved
+
+
+class ServerMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None):
+        self.registry = registry or CollectorRegistry()
+        r = self.registry
+        self.request_duration = Histogram(
+            "flowpolicy_request_duration_seconds", "Successful Act request time inside the server, decode to response ready",
+            ["model", "transport"], buckets=LATENCY_BUCKETS, registry=r)
+        self.queue_wait = Histogram(
+            "flowpolicy_queue_wait_seconds", "Time a request waited in its model's batcher queue",
+            ["model"], buckets=LATENCY_BUCKETS, registry=r)
+        self.inference = Histogram(
+            "flowpolicy_inference_seconds", "Forward pass time of one batch",
+            ["model"], buckets=LATENCY_BUCKETS, registry=r)
+        self.batch_size = Histogram(
+            "flowpolicy_batch_size", "Requests per forward pass", ["model"], buckets=BATCH_BUCKETS, registry=r)
+        self.requests = Counter(
+            "flowpolicy_requests_total", "Act requests answered, by gRPC status code name",
+            ["model", "code", "transport"], registry=r)
+        self.active_streams = Gauge(
+            "flowpolicy_active_streams", "Open Act streams (episode sessions)", ["transport"], registry=r)
+        self.queue_depth = Gauge(
+            "flowpolicy_queue_depth", "Requests waiting in the batcher queue", ["model"], registry=r)
+        self.queue_capacity = Gauge(
+            "flowpolicy_queue_capacity", "Batcher queue bound (--max-queue)", ["model"], registry=r)
+        self.model_info = Gauge(
+            "flowpolicy_model_info", "Served model (value 1)", ["model", "version", "method", "device", "task"],
+            registry=r)
+        self._http = None
+        self._http_thread: threading.Thread | None = None
+
+    # ---- wiring ------------------------------------------------------------------------------
+    def set_model_info(self, d: "ModelDescription") -> None:
+        self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1)
+        for transport in ("grpc",):  # present from the start, so rate() has a zero baseline
+            self.requests.labels(d.name, "OK", transport)
+            self.request_duration.labels(d.name, transport)
+
+    def track_queue(self, model: str, batcher: "DynamicBatcher") -> None:
+        self.queue_depth.labels(model).set_function(lambda: batcher.depth)
+        self.queue_capacity.labels(model).set(batcher.max_queue)
+
+    def batch_hook(self, model: str) -> Callable[[int, float, Sequence[float]], None]:
+        """The batcher's on_batch callback for one model."""
+        wait = self.queue_wait.labels(model)
+        inf = self.inference.labels(model)
+        size = self.batch_size.labels(model)
+
+        def on_batch(batch_size: int, compute_s: float, waits: Sequence[float]) -> None:
+            size.observe(batch_size)
+            inf.observe(compute_s)
+            for w in waits:
+                wait.observe(w)
+        return on_batch
+
+    def transport(self, transport: str) -> None:
+        """Declare a transport so its active-streams gauge reads 0 before the first stream."""
+        self.active_streams.labels(transport).set(0)
+
+    # ---- per request / stream ----------------------------------------------------------------
+    def observe_request(self, model: str | None, transport: str, code: str, duration_s: float | None) -> None:
+        m = model or NO_MODEL
+        self.requests.labels(m, code, transport).inc()
+        if duration_s is not None:
+            self.request_duration.labels(m, transport).observe(duration_s)
+
+    def stream_opened(self, transport: str) -> None:
+        self.active_streams.labels(transport).inc()
+
+    def stream_closed(self, transport: str) -> None:
+        self.active_streams.labels(transport).dec()
+
+    # ---- /metrics endpoint -------------------------------------------------------------------
+    def serve_http(self, host: str, port: int) -> int:
+        """Start /metrics on host:port (0 = any free port); returns the bound port."""
+        self._http, self._http_thread = start_http_server(port, addr=host, registry=self.registry)
+        return int(self._http.server_port)
+
+    def close(self) -> None:
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
+            self._http = None

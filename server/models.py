@@ -1,0 +1,144 @@
+"""A served model: a loaded checkpoint, its batch forward pass and its public description.
+
+`ServedModel.run_batch(payloads)` is what the model's batcher calls on its worker thread: it
+stacks the payloads into preallocated (max_batch_size, ...) buffers, runs one
+`Policy.predict_action` under `torch.inference_mode()` and returns one (executed_steps, Da)
+float32 array per payload.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ModelDescription:
+    """The public spec of a served model (ModelInfo on the wire)."""
+
+    name: str
+    n_points: int
+    state_dim: int
+    action_dim: int
+    n_obs_steps: int
+    n_action_steps: int
+    executed_steps: int
+    horizon: int
+    method: str
+    version: str
+    device: str
+    task: str
+    obs_meta: dict
+    max_batch_size: int
+
+
+@dataclass(frozen=True)
+class Payload:
+    """One request's input to a forward pass: its stacked history and optional noise seed."""
+
+    points: np.ndarray     # (To, N, 3) float32
+    agent_pos: np.ndarray  # (To, Ds) float32
+    noise_seed: int | None
+
+
+def noise_for_seed(seed: int, horizon: int, action_dim: int) -> torch.Tensor:
+    """x_0 (horizon, Da) float32 for ActRequest.noise_seed: torch.randn from Generator(seed)."""
+    g = torch.Generator().manual_seed(int(seed))
+    return torch.randn((horizon, action_dim), generator=g, dtype=torch.float32)
+
+
+def file_version(path: str | Path) -> str:
+    """Content hash of a checkpoint file: the model version clients see (12 hex digits)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
+
+def resolve_device(device: str) -> str:
+    """'auto' -> 'cuda' when a GPU is visible, else 'cpu'; other values pass through checked."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: no CUDA device is available")
+    return device
+
+
+class ServedModel:
+    def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0):
+        self.ckpt = ckpt
+        self.policy = ckpt.policy
+        self.spec = ckpt.spec
+        self.name = ckpt.name
+        self.device = torch.device(device)
+        self.max_batch_size = max_batch_size
+        s = self.spec
+        # Preallocated host buffers: a batch is written row by row, then viewed [:B] (no concat).
+        self._points = torch.empty((max_batch_size, s.n_obs_steps, s.n_points, 3), dtype=torch.float32)
+        self._agent = torch.empty((max_batch_size, s.n_obs_steps, s.state_dim), dtype=torch.float32)
+        self._noise = torch.empty((max_batch_size, s.horizon, s.action_dim), dtype=torch.float32)
+        if self.device.type == "cuda":  # pinned memory makes the host->device copy asynchronous
+            self._points, self._agent, self._noise = (t.pin_memory() for t in (self._points, self._agent, self._noise))
+        self._rng = torch.Generator().manual_seed(seed)  # noise for requests without a seed
+        self.description = ModelDescription(
+            name=self.name, n_points=s.n_points, state_dim=s.state_dim, action_dim=s.action_dim,
+            n_obs_steps=s.n_obs_steps, n_action_steps=s.n_action_steps, executed_steps=s.executed_steps,
+            horizon=s.horizon, method=ckpt.method, version=version, device=str(self.device),
+            task=ckpt.task, obs_meta=dict(ckpt.obs_meta), max_batch_size=max_batch_size,
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int) -> "ServedModel":
+        """Load and validate a checkpoint (CheckpointError: one clear line)."""
+        ckpt = load_checkpoint(path, device=device, name=name or Path(path).stem)
+        return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size)
+
+    def run_batch(self, payloads: Sequence[Payload]) -> list[np.ndarray]:
+        """B payloads -> B arrays (executed_steps, Da) float32, one forward pass."""
+        b = len(payloads)
+        s = self.spec
+        for i, p in enumerate(payloads):
+            self._points[i].copy_(torch.from_numpy(p.points))
+            self._agent[i].copy_(torch.from_numpy(p.agent_pos))
+            if p.noise_seed is None:
+                self._noise[i].normal_(generator=self._rng)
+            else:
+                self._noise[i].copy_(noise_for_seed(p.noise_seed, s.horizon, s.action_dim))
+        dev = self.device
+        nb = dev.type == "cuda"
+        with torch.inference_mode():
+            out = self.policy.predict_action(
+                self._points[:b].to(dev, non_blocking=nb),
+                self._agent[:b].to(dev, non_blocking=nb),
+                noise=self._noise[:b].to(dev, non_blocking=nb),
+            )
+            out = out.to("cpu", dtype=torch.float32).numpy()
+        return [out[i] for i in range(b)]
+
+    def warm_up(self) -> float:
+        """Run batch 1 and the largest batch once (allocators, kernels); returns seconds; raises on NaN."""
+        s = self.spec
+        t0 = time.monotonic()
+        for b in sorted({1, self.max_batch_size}):
+            payload = Payload(np.zeros((s.n_obs_steps, s.n_points, 3), np.float32),
+                              np.zeros((s.n_obs_steps, s.state_dim), np.float32), noise_seed=0)
+            outs = self.run_batch([payload] * b)
+            if outs[0].shape != (s.executed_steps, s.action_dim) or not np.isfinite(outs[0]).all():
+                raise ValueError(f"model {self.name}: warm-up produced {outs[0].shape} / non-finite actions")
+        return time.monotonic() - t0
+
+    def obs_meta_json(self) -> str:
+        return json.dumps(self.description.obs_meta, sort_keys=True)
