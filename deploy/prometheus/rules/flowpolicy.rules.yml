@@ -1,0 +1,84 @@
+# Recording and alerting rules for fp-serve. Metric names: docs/CONTRACTS.md ("Prometheus metrics").
+# Unit tests: promtool test rules deploy/prometheus/tests/flowpolicy.rules.test.yml
+# The Kubernetes PrometheusRule (deploy/k8s/components/monitoring/prometheusrule.yaml) is generated
+# from this file: python deploy/prometheus/sync_prometheusrule.py
+groups:
+  - name: flowpolicy.recording
+    rules:
+      # Latency quantiles per model and transport, server side, end to end.
+      - record: model_transport:flowpolicy_request_duration_seconds_bucket:rate5m
+        expr: sum by (model, transport, le) (rate(flowpolicy_request_duration_seconds_bucket[5m]))
+      - record: model_transport:flowpolicy_request_duration_seconds:p50_5m
+        expr: histogram_quantile(0.50, model_transport:flowpolicy_request_duration_seconds_bucket:rate5m)
+      - record: model_transport:flowpolicy_request_duration_seconds:p90_5m
+        expr: histogram_quantile(0.90, model_transport:flowpolicy_request_duration_seconds_bucket:rate5m)
+      - record: model_transport:flowpolicy_request_duration_seconds:p99_5m
+        expr: histogram_quantile(0.99, model_transport:flowpolicy_request_duration_seconds_bucket:rate5m)
+      # Throughput and errors; any code but OK counts as an error.
+      - record: model:flowpolicy_requests:rate5m
+        expr: sum by (model) (rate(flowpolicy_requests_total[5m]))
+      - record: model:flowpolicy_request_errors:rate5m
+        expr: sum by (model) (rate(flowpolicy_requests_total{code!="OK"}[5m]))
+      - record: model:flowpolicy_request_errors:ratio_rate5m
+        expr: model:flowpolicy_request_errors:rate5m / model:flowpolicy_requests:rate5m
+      # Fill of the bounded request queue (1 = full: new requests get RESOURCE_EXHAUSTED).
+      - record: model_instance:flowpolicy_queue_utilization:ratio
+        expr: max by (model, instance) (flowpolicy_queue_depth / flowpolicy_queue_capacity)
+      # Mean requests per forward pass: how much the dynamic batcher is batching.
+      - record: model:flowpolicy_batch_size:mean_rate5m
+        expr: sum by (model) (rate(flowpolicy_batch_size_sum[5m])) / sum by (model) (rate(flowpolicy_batch_size_count[5m]))
+
+  - name: flowpolicy.alerts
+    rules:
+      - alert: FlowPolicyActLatencyAboveControlPeriod
+        # 33 ms is one control period at 30 Hz: a slower answer makes the robot miss a step.
+        expr: model_transport:flowpolicy_request_duration_seconds:p99_5m > 0.033
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "p99 Act latency of {{ $labels.model }} ({{ $labels.transport }}) is {{ $value | humanizeDuration }}"
+          description: >-
+            The server-side p99 Act latency of model {{ $labels.model }} over {{ $labels.transport }}
+            has been above the 33 ms control period (30 Hz) for 5 minutes. Check the queue-wait and
+            inference panels: queue wait means too few replicas, inference time a slow device.
+      - alert: FlowPolicyErrorRatioHigh
+        expr: model:flowpolicy_request_errors:ratio_rate5m > 0.01
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of Act requests to {{ $labels.model }} fail"
+          description: >-
+            More than 1% of the requests to model {{ $labels.model }} answered with a code other
+            than OK for 5 minutes. The "errors by code" panel shows which codes.
+      - alert: FlowPolicyQueueSaturated
+        expr: model_instance:flowpolicy_queue_utilization:ratio > 0.8
+        for: 2m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Request queue of {{ $labels.model }} on {{ $labels.instance }} is {{ $value | humanizePercentage }} full"
+          description: >-
+            The bounded request queue of model {{ $labels.model }} has been over 80% full for 2
+            minutes; when full, requests are refused with RESOURCE_EXHAUSTED. Add replicas or GPUs.
+      - alert: FlowPolicyRequestsShed
+        expr: sum by (model) (rate(flowpolicy_requests_total{code="RESOURCE_EXHAUSTED"}[5m])) > 0
+        for: 1m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.model }} refuses requests: queue full"
+          description: >-
+            Model {{ $labels.model }} answered RESOURCE_EXHAUSTED (queue full) for the last minute.
+      - alert: FlowPolicyNoTargetsUp
+        # absent(... == 1) fires both when every target is down and when none is discovered at all.
+        expr: absent(up{job="fp-serve"} == 1)
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: No fp-serve target is up
+          description: >-
+            Prometheus has scraped no healthy fp-serve target for a minute: the servers are down, or
+            service discovery finds none.
