@@ -117,7 +117,7 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "`fp-eval`, 1 torch thread, on the shared machine below.", ""]
     out += ["## Summary (success %, fixed final checkpoint)", ""] + _summary_lines(results, experts, tasks) + [""]
     out += ["## Every run", "",
-            "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per seed 0/1/2 | "
+            "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
             "inference ms (p50) | training time | steps |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (tasks.index(r.task) if r.task in tasks else 99, r.method, r.seed)):
         rec = results[r]

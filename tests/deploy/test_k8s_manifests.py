@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -19,6 +20,9 @@ K8S = DEPLOY / "k8s"
 VARIANTS = ["", "overlays/gpu", "sim-eval"]
 COMPONENTS = ["gpu", "monitoring", "models-pvc"]
 OPERATOR_KINDS = {"PodMonitor", "PrometheusRule"}
+
+# kubectl ships with this project's machine image (no Debian package provides it).
+pytestmark = pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl is not installed")
 
 
 def kustomize(path: Path) -> list[dict]:
