@@ -1,0 +1,56 @@
+"""A FlowPolicy checkpoint run in-process, as a policy for the episode runner (fp-eval).
+
+Keeps the episode's observation history itself (``ObservationHistory``: the last n_obs_steps frames,
+the first frame repeated after a reset) and supports ``observe`` so the runner can feed it the
+consecutive frames training windows are made of.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class LocalPolicy:
+    def __init__(self, ckpt_path: str, device: str = "cpu", noise_seed: int | None = 0):
+        import torch
+
+        from flowpolicy.policy.checkpoint import load_checkpoint
+        from flowpolicy.policy.history import ObservationHistory
+
+        self._torch = torch
+        self.ckpt = load_checkpoint(ckpt_path, device=device)
+        self.path, self.device = str(ckpt_path), device
+        self.spec = self.ckpt.spec
+        self.n_obs_steps = self.spec.n_obs_steps
+        self.history = ObservationHistory(self.spec.n_obs_steps)
+        self.generator = None
+        if noise_seed is not None:
+            self.generator = torch.Generator(device=device).manual_seed(int(noise_seed))
+
+    @property
+    def obs_meta(self) -> dict:
+        return dict(self.ckpt.obs_meta or {})
+
+    def reset(self) -> None:
+        self.history.reset()
+
+    def observe(self, points: np.ndarray, agent_pos: np.ndarray) -> None:
+        self.history.push(points, agent_pos)
+
+    def act(self, points: np.ndarray, agent_pos: np.ndarray) -> np.ndarray:
+        """(N, 3), (Ds,) -> executed actions (executed_steps, Da) float32."""
+        torch = self._torch
+        self.history.push(points, agent_pos)
+        pts, pos = self.history.stacked()                       # (To, N, 3), (To, Ds)
+        with torch.inference_mode():
+            out = self.ckpt.policy.predict_action(
+                torch.from_numpy(pts)[None].to(self.device), torch.from_numpy(pos)[None].to(self.device),
+                generator=self.generator)                       # (1, executed_steps, Da)
+        return out[0].float().cpu().numpy()
+
+    def describe(self) -> dict:
+        s = self.spec
+        return {"kind": "local", "ckpt": self.path, "name": self.ckpt.name, "task": self.ckpt.task,
+                "method": self.ckpt.method, "device": self.device, "n_points": s.n_points,
+                "state_dim": s.state_dim, "action_dim": s.action_dim, "n_obs_steps": s.n_obs_steps,
+                "executed_steps": s.executed_steps}

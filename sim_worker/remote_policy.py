@@ -1,0 +1,49 @@
+"""A policy served by fp-serve, as a policy for the episode runner (sim_worker).
+
+One episode = one Act stream session; the observation history lives on the server (a new history at
+every reset). The client keeps deadlines, reconnects on UNAVAILABLE and raises typed PolicyErrors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flowpolicy.sim_worker.compat import ModelView
+
+
+def model_view(info) -> ModelView:
+    """flowpolicy.client.ModelInfo -> what the pipeline checks need."""
+    return ModelView(int(info.n_points), int(info.state_dim), int(info.action_dim), info.task or "",
+                     dict(info.obs_meta or {}), info.name)
+
+
+class RemotePolicy:
+    def __init__(self, client, info, *, timeout_s: float | None = None):
+        self.client, self.info = client, info
+        self.n_obs_steps = int(info.n_obs_steps)
+        self.timeout_s = timeout_s
+        self.session = client.session(info.name)
+        self.history_restarts = 0
+        if hasattr(self.session, "observe"):
+            # a server that can take a frame without inference gets consecutive-frame histories
+            self.observe = self.session.observe
+
+    def reset(self) -> None:
+        self.session.reset()
+
+    def act(self, points: np.ndarray, agent_pos: np.ndarray) -> np.ndarray:
+        """(N, 3), (Ds,) -> (executed_steps, Da) float32, computed by the server."""
+        actions = self.session.act(points, agent_pos, timeout_s=self.timeout_s)
+        if getattr(self.session, "history_restarted", False):
+            self.history_restarts += 1
+        return actions
+
+    def describe(self) -> dict:
+        i = self.info
+        return {"kind": "remote", "server": self.client.target, "model": i.name, "version": i.version,
+                "method": i.method, "device": i.device, "n_points": i.n_points, "state_dim": i.state_dim,
+                "action_dim": i.action_dim, "n_obs_steps": i.n_obs_steps, "executed_steps": i.executed_steps,
+                "reconnects": int(getattr(self.session, "reconnects", 0)), "history_restarts": self.history_restarts}
+
+    def close(self) -> None:
+        self.session.close()

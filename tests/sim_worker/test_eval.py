@@ -1,0 +1,102 @@
+"""fp-eval: a checkpoint evaluated in-process through the shared runner and pipeline."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from flowpolicy.sim_worker.eval_cli import main as eval_main
+from flowpolicy.sim_worker.local_policy import LocalPolicy
+from flowpolicy.sim_worker.observation import ObsConfig
+from flowpolicy.sim_worker.seeding import layout_seed
+from tests.helpers import make_tiny_checkpoint
+
+
+def _exit_code(argv):
+    try:
+        return eval_main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+def test_local_policy_acts_from_its_history(tiny_checkpoint):
+    a, b = LocalPolicy(tiny_checkpoint, noise_seed=5), LocalPolicy(tiny_checkpoint, noise_seed=5)
+    rng = np.random.default_rng(0)
+    frames = [(rng.uniform(-1, 1, (64, 3)).astype(np.float32), rng.uniform(0, 1, 9).astype(np.float32)) for _ in range(2)]
+    a.observe(*frames[0])
+    out = a.act(*frames[1])
+    assert out.shape == (3, 4) and out.dtype == np.float32
+    # the same two frames and noise stream through the core API directly give the same actions
+    pts = torch.from_numpy(np.stack([f[0] for f in frames]))[None]
+    pos = torch.from_numpy(np.stack([f[1] for f in frames]))[None]
+    with torch.inference_mode():
+        ref = b.ckpt.policy.predict_action(pts, pos, generator=torch.Generator().manual_seed(5))[0].numpy()
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+    a.reset()
+    assert len(a.history) == 0
+
+
+def test_fp_eval_writes_the_summary(tiny_checkpoint, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--seeds", "0,1", "--max-steps", "9",
+                       "--json", str(out), "--no-progress"]) == 0
+    s = json.loads(out.read_text())
+    assert s["task"] == "door-open" and s["seeds"] == [0, 1] and s["n_episodes"] == 2
+    assert [e["layout_seed"] for e in s["episodes"]] == [layout_seed(0, 0), layout_seed(1, 0)]
+    assert s["history"] == "consecutive" and s["policy"]["kind"] == "local"
+    assert s["latency_ms"]["n"] == 6 and s["observation"]["n_points"] == 64
+    assert "door-open: success 0.000 over 2 episodes" in capsys.readouterr().out
+    assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--max-steps", "9", "--history", "per-call",
+                       "--json", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["history"] == "per-call"
+
+
+def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys):
+    meta = ObsConfig.for_task("door-open", image_size=84, n_points=64).to_dict()
+    ckpt = str(make_tiny_checkpoint(tmp_path / "door84.pt", obs_meta=meta))
+    out = tmp_path / "e.json"
+    assert _exit_code(["--ckpt", ckpt, "--episodes", "1", "--max-steps", "3", "--json", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["observation"]["image_size"] == 84
+    capsys.readouterr()
+    assert _exit_code(["--ckpt", ckpt, "--image-size", "128", "--episodes", "1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fp-eval: error: model 'door84' does not fit this pipeline: image_size: pipeline 128")
+    assert "\n" not in err
+    assert _exit_code(["--ckpt", ckpt, "--task", "drawer-open", "--episodes", "1"]) == 1
+    assert "task: running drawer-open, model trained on door-open" in capsys.readouterr().err
+    assert _exit_code(["--ckpt", ckpt, "--task", "drawer-open", "--allow-mismatch", "--episodes", "1",
+                       "--max-steps", "3", "--no-progress"]) == 0
+    assert "warning: task" in capsys.readouterr().err
+    assert _exit_code(["--ckpt", ckpt, "--task", "adroit-door", "--allow-mismatch", "--episodes", "1"]) == 1
+    assert "state_dim: adroit-door gives 24, model takes 9" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--ckpt", "/nonexistent/model.pt"], "fp-eval: error: /nonexistent/model.pt"),
+    (["--seeds", "x"], "fp-eval: error: bad seed list 'x'"),
+])
+def test_fp_eval_errors_are_one_line(tiny_checkpoint, argv, message, capsys):
+    if argv[0] != "--ckpt":
+        argv = ["--ckpt", tiny_checkpoint] + argv
+    assert _exit_code(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(message) and "\n" not in err
+
+
+@pytest.mark.slow
+def test_collect_train_evaluate(tmp_path):
+    """fp-collect -> fp-train -> fp-eval: the pipeline settings travel from the dataset through the
+    checkpoint's obs_meta back into the evaluation pipeline."""
+    from flowpolicy.policy.train_cli import main as train_main
+    from flowpolicy.sim_worker.collect_cli import main as collect_main
+
+    data, ckpt, out = tmp_path / "bpw.zarr", tmp_path / "bpw.pt", tmp_path / "e.json"
+    assert collect_main(["--task", "button-press-wall", "--episodes", "2", "--max-steps", "80", "--out", str(data),
+                         "--no-progress", "--image-size", "84"]) == 0
+    train_main(["--data", str(data), "--out", str(ckpt), "--preset", "tiny", "--steps", "3", "--n-points", "256",
+                "--val-episodes", "1", "--threads", "1", "--no-progress"])
+    assert _exit_code(["--ckpt", str(ckpt), "--episodes", "1", "--max-steps", "6", "--json", str(out),
+                       "--no-progress"]) == 0
+    obs = json.loads(out.read_text())["observation"]
+    assert (obs["image_size"], obs["n_points"], obs["camera"]) == (84, 256, "corner2")
