@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
     p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--backend", default="folded", choices=["folded", "eager"],
+                   help="folded: convolutions reduced to their live taps for the horizon (exact, faster); eager: as trained")
     p.add_argument("--max-batch-size", type=_positive_int, default=32)
     p.add_argument("--max-delay-ms", type=_non_negative_float, default=2.0,
                    help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
@@ -78,7 +80,7 @@ def parse_ckpt_arg(arg: str) -> tuple[Path, str]:
     return p, p.stem
 
 
-def load_models(ckpts: list[str], device: str, max_batch_size: int) -> dict:
+def load_models(ckpts: list[str], device: str, max_batch_size: int, backend: str = "folded") -> dict:
     """Load, validate and warm every checkpoint; UsageError (one line) on the first bad one."""
     from flowpolicy.policy.checkpoint import CheckpointError
     from flowpolicy.server.models import ServedModel, resolve_device
@@ -100,7 +102,7 @@ def load_models(ckpts: list[str], device: str, max_batch_size: int) -> dict:
     models = {}
     for name, (arg, path) in wanted.items():
         try:
-            model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size)
+            model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend)
             warm_s = model.warm_up()
         except CheckpointError as e:
             raise UsageError(f"--ckpt {arg}: {e}") from None
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             auth_tokens=tokens)
         from flowpolicy.server.app import server_credentials
         server_credentials(opts)  # check TLS files before the (slow) model loading
-        models = load_models(args.ckpt, args.device, args.max_batch_size)
+        models = load_models(args.ckpt, args.device, args.max_batch_size, args.backend)
         asyncio.run(serve(models, opts, args))
     except (UsageError, TokenFileError, ServeError) as e:
         print(f"fp-serve: error: {e}", file=sys.stderr)

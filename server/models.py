@@ -20,6 +20,12 @@ import numpy as np
 import torch
 
 from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
+from flowpolicy.policy.fold import fold_policy
+
+# Inference backends: "folded" (default) runs the U-Net with every convolution reduced to the taps that can
+# touch real input at the checkpoint's horizon (exact; 3-6x faster on CPU for the paper-size net);
+# "eager" runs the network as trained.
+BACKENDS = ("folded", "eager")
 
 log = logging.getLogger(__name__)
 
@@ -78,9 +84,13 @@ def resolve_device(device: str) -> str:
 
 
 class ServedModel:
-    def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0):
+    def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0,
+                 backend: str = "folded"):
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.ckpt = ckpt
-        self.policy = ckpt.policy
+        self.backend = backend
+        self.policy = fold_policy(ckpt.policy) if backend == "folded" else ckpt.policy
         self.spec = ckpt.spec
         self.name = ckpt.name
         self.device = torch.device(device)
@@ -101,10 +111,11 @@ class ServedModel:
         )
 
     @classmethod
-    def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int) -> "ServedModel":
+    def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int,
+             backend: str = "folded") -> "ServedModel":
         """Load and validate a checkpoint (CheckpointError: one clear line)."""
         ckpt = load_checkpoint(path, device=device, name=name or Path(path).stem)
-        return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size)
+        return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size, backend=backend)
 
     def run_batch(self, payloads: Sequence[Payload]) -> list[np.ndarray]:
         """B payloads -> B arrays (executed_steps, Da) float32, one forward pass."""
