@@ -43,6 +43,37 @@ def build_parser() -> argparse.ArgumentParser:
     gpu.add_argument("--runs", type=int, default=100)
     gpu.add_argument("--json")
 
+    sv = sub.add_parser("serve", help="Act over gRPC vs in-process vs a bare gRPC ping-pong")
+    sv.add_argument("--preset", default="paper")
+    sv.add_argument("--points", type=int, default=512)
+    sv.add_argument("--server-threads", type=int, default=2)
+    sv.add_argument("--requests", type=int, default=300)
+    sv.add_argument("--json")
+
+    tp = sub.add_parser("throughput", help="served actions/s vs concurrent streams, batching on/off")
+    tp.add_argument("--preset", default="paper")
+    tp.add_argument("--points", type=int, default=512)
+    tp.add_argument("--server-threads", type=int, default=2)
+    tp.add_argument("--streams", default="1,8,32,64")
+    tp.add_argument("--duration", type=float, default=6.0, help="seconds measured per point (over all rounds)")
+    tp.add_argument("--plot", default="throughput.png")
+    tp.add_argument("--json")
+
+    pl = sub.add_parser("pipeline", help="observation pipeline cost per step at 84 and 128")
+    pl.add_argument("--task", default="button-press-wall")
+    pl.add_argument("--sizes", default="84,128")
+    pl.add_argument("--steps", type=int, default=200)
+    pl.add_argument("--json")
+
+    al = sub.add_parser("all", help="every benchmark in one run, one JSON")
+    al.add_argument("--quick", action="store_true", help="small settings: a few minutes on a 2-core CPU")
+    al.add_argument("--preset", help="network for every benchmark (default paper; cpu-small with --quick)")
+    al.add_argument("--plot", default="throughput.png")
+    al.add_argument("--json")
+
+    sub.add_parser("results", help="train/evaluate the results matrix and rebuild docs/RESULTS.md "
+                   "(fp-bench results --help)", add_help=False)
+
     tr = sub.add_parser("train", help="training-loop steps/s of the CPU presets")
     tr.add_argument("--presets", default="cpu-small,cpu-base")
     tr.add_argument("--points", type=int, default=512)
@@ -53,7 +84,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def run_all(quick: bool, preset: str | None, plot: str | None) -> dict:
+    from . import nfe, pipeline, serve, train_speed
+    preset = preset or ("cpu-small" if quick else "paper")
+    q = quick
+    return {
+        "quick": q, "preset": preset,
+        "nfe": nfe.run(preset, 512, 5 if q else 30),
+        "serve": serve.serve(preset, 512, 2, 60 if q else 300, 2 if q else 3),
+        "throughput": serve.throughput(preset, 512, 2, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
+                                       1 if q else 2, plot),
+        "pipeline": pipeline.run(steps=30 if q else 200),
+        "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["results"]:  # the results pipeline has its own, larger argument parser
+        from . import results
+        return results.main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -67,6 +117,18 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "gpu":
         from . import gpu
         result = gpu.run(args.preset, args.points, args.runs)
+    elif args.cmd == "serve":
+        from . import serve
+        result = serve.serve(args.preset, args.points, args.server_threads, args.requests)
+    elif args.cmd == "throughput":
+        from . import serve
+        result = serve.throughput(args.preset, args.points, args.server_threads,
+                                  [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
+    elif args.cmd == "pipeline":
+        from . import pipeline
+        result = pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)
+    elif args.cmd == "all":
+        result = run_all(args.quick, args.preset, args.plot)
     elif args.cmd == "train":
         from . import train_speed
         result = train_speed.run(args.presets.split(","), args.points, args.batch_size, args.steps,

@@ -33,3 +33,25 @@ def test_train_speed_runs_the_training_loop(tmp_path):
 def test_cuda_request_without_a_gpu_is_one_clear_error(capsys, argv):
     assert cli.main(argv) == 2
     assert "no CUDA device" in capsys.readouterr().err
+
+
+def test_all_quick_writes_every_figure(tmp_path):
+    out, plot = tmp_path / "all.json", tmp_path / "tp.png"
+    assert cli.main(["all", "--quick", "--preset", "tiny", "--plot", str(plot), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert {"flowpolicy_ms", "ddim10_ms", "speedup", "plain_ms", "optimized_ms"} <= set(r["nfe"])
+    serve = r["serve"]
+    for key in ("inproc_p50_ms", "grpc_p50_ms", "grpc_p99_ms", "floor_p50_ms", "overhead_ratio"):
+        assert serve[key] == serve[key] and serve[key] is not None  # present and not NaN
+    assert serve["grpc_p50_ms"] > serve["floor_p50_ms"] > 0  # a real call costs more than the bare transport
+    tp = r["throughput"]
+    assert [p["streams"] for p in tp["points"]] == [1, 8, 32]
+    assert tp["points"][-1]["mean_batch_size"] > 1  # 32 streams really get batched
+    for key in ("efficiency", "batching_gain", "plain_b32_ms", "optimized_b32_ms", "speedup_vs_plain_b32"):
+        assert tp[key] > 0
+    assert plot.stat().st_size > 10_000
+    for size in ("84", "128"):
+        stages = r["pipeline"][size]
+        assert {"step_ms", "render_ms", "cloud_ms", "crop_ms", "fps_ms", "total_ms"} <= set(stages)
+        assert stages["total_ms"] >= stages["render_ms"] > 0
+    assert r["train"]["runs"][0]["steps_per_s"] > 0

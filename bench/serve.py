@@ -1,0 +1,115 @@
+"""fp-bench serve and throughput: the serving figures, from flowpolicy.server.bench (servers in their own
+processes), plus the in-process batched forward pass they are compared with."""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowpolicy.policy.fold import fold_policy
+from flowpolicy.server import bench as server_bench
+from flowpolicy.server.models import Payload, ServedModel
+
+from .nfe import example_inputs, make_policies
+from .timing import interleaved, median_ms
+
+
+def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3) -> dict:
+    """Act over gRPC vs the same call in-process vs a bare gRPC ping-pong of the same payload (asyncio)."""
+    r = server_bench.run(preset, n_points, threads, requests, 1.0, [], rounds)
+    lat = r["latency"]
+    inproc, grpc, floor = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"]
+    return {
+        "preset": preset, "n_points": n_points, "torch_threads": threads, "request_bytes": r["request_bytes"],
+        "inproc_p50_ms": inproc["p50_ms"], "inproc_p99_ms": inproc["p99_ms"],
+        "grpc_p50_ms": grpc["p50_ms"], "grpc_p99_ms": grpc["p99_ms"],
+        "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],
+        "floor_p50_ms": floor["p50_ms"], "floor_p99_ms": floor["p99_ms"],
+        "overhead_ratio": (grpc["p50_ms"] - inproc["p50_ms"]) / floor["p50_ms"],
+        "latency": lat, "load_average": r["load_average"],
+    }
+
+
+def bare_forward(model: ServedModel, batch: int, runs: int = 10) -> float:
+    """Actions per second of ServedModel.run_batch at `batch` (the server's own forward, no transport)."""
+    s = model.spec
+    rng = np.random.default_rng(0)
+    payloads = [Payload(rng.uniform(-1, 1, (s.n_obs_steps, s.n_points, 3)).astype(np.float32),
+                        rng.uniform(0, 1, (s.n_obs_steps, s.state_dim)).astype(np.float32), None) for _ in range(batch)]
+    t = interleaved({"f": lambda: model.run_batch(payloads)}, runs, warmup=2)["f"]
+    return batch * s.executed_steps / (median_ms(t) / 1000)
+
+
+def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
+    pol = make_policies(preset, n_points, "cpu")["flowpolicy"]
+    folded = fold_policy(pol)
+    points, agent_pos, noise = example_inputs(pol, 32, "cpu")
+
+    def call(p):
+        def f():
+            with torch.inference_mode():
+                return p.predict_action(points, agent_pos, noise=noise)
+        return f
+    t = interleaved({"plain": call(pol), "optimized": call(folded)}, runs, warmup=1)
+    plain, opt = median_ms(t["plain"]), median_ms(t["optimized"])
+    with torch.inference_mode():
+        diff = (call(pol)() - call(folded)()).abs().max().item()
+    return {"plain_b32_ms": plain, "optimized_b32_ms": opt, "speedup_vs_plain_b32": plain / opt, "max_abs_diff_b32": diff}
+
+
+def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
+               duration_s: float = 6.0, rounds: int = 2, plot: str | None = None) -> dict:
+    r = server_bench.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = ServedModel.load(server_bench.make_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
+                                 device="cpu", max_batch_size=max(streams))
+    executed = model.spec.executed_steps
+    points = []
+    for on, off in zip(r["throughput"]["batching_on"], r["throughput"]["batching_off"]):
+        b = max(1, int(round(on["mean_batch_size"])))
+        points.append({
+            "streams": on["streams"],
+            "served_actions_per_s_on": on["requests_per_s"] * executed,
+            "served_actions_per_s_off": off["requests_per_s"] * executed,
+            "mean_batch_size": on["mean_batch_size"], "p50_ms_on": on.get("p50_ms"), "p99_ms_on": on.get("p99_ms"),
+            "p50_ms_off": off.get("p50_ms"), "p99_ms_off": off.get("p99_ms"),
+            "bare_batch": b, "bare_actions_per_s": bare_forward(model, b),
+        })
+    out = {"preset": preset, "n_points": n_points, "torch_threads": threads, "points": points,
+           "load_average": r["load_average"], **plain_vs_folded_b32(preset, n_points)}
+    at = {p["streams"]: p for p in points}
+    ref = at.get(32) or points[-1]
+    out["efficiency"] = ref["served_actions_per_s_on"] / ref["bare_actions_per_s"]
+    out["batching_gain"] = ref["served_actions_per_s_on"] / ref["served_actions_per_s_off"]
+    out["reference_streams"] = ref["streams"]
+    if plot:
+        _plot(points, plot, preset)
+        out["plot"] = plot
+    return out
+
+
+def _plot(points: list[dict], path: str, preset: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    s = [p["streams"] for p in points]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    a1.plot(s, [p["served_actions_per_s_on"] for p in points], "o-", label="batching on")
+    a1.plot(s, [p["served_actions_per_s_off"] for p in points], "s--", label="batching off")
+    a1.plot(s, [p["bare_actions_per_s"] for p in points], "k:", label="bare forward at realised batch")
+    a1.set(xlabel="concurrent streams", ylabel="actions / s", title=f"throughput ({preset})", xscale="log")
+    a2.plot(s, [p["p50_ms_on"] for p in points], "o-", label="p50 on")
+    a2.plot(s, [p["p99_ms_on"] for p in points], "o:", label="p99 on")
+    a2.plot(s, [p["p50_ms_off"] for p in points], "s--", label="p50 off")
+    a2.set(xlabel="concurrent streams", ylabel="Act latency (ms)", title="latency", xscale="log", yscale="log")
+    for a in (a1, a2):
+        a.set_xticks(s, [str(x) for x in s])
+        a.minorticks_off()
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
