@@ -8,7 +8,7 @@
 #
 # Checkpoints are read from /models: mount them (`-v $PWD/runs:/models:ro`) or bake them into a
 # derived image (`FROM flowpolicy-serving:cpu` + `COPY door-open.pt /models/`), see docs/deploy.md.
-# The install steps are the ones CI runs (.ci/run); tests/deploy/test_dockerfile.py keeps them equal.
+# The install steps are the ones CI runs (scripts/install.sh, run by .ci/run); tests/deploy/test_dockerfile.py keeps them equal.
 
 ARG PYTHON_VERSION=3.11
 

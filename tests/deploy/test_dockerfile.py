@@ -36,8 +36,10 @@ def _image_commands(target: str) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def ci_commands() -> list[list[str]]:
-    path = REPO / ".ci" / "run"
-    assert path.is_file(), ".ci/run is missing: the Dockerfile's install steps are checked against it"
+    # .ci/run installs through scripts/install.sh; both must exist and CI must really call it.
+    assert "scripts/install.sh" in (REPO / ".ci" / "run").read_text(), ".ci/run no longer runs scripts/install.sh"
+    path = REPO / "scripts" / "install.sh"
+    assert path.is_file(), "scripts/install.sh is missing: the Dockerfile's install steps are checked against it"
     return shell_commands(path.read_text())
 
 
@@ -81,7 +83,7 @@ CI_TEST_TOOLS = {"prometheus", "nodejs", "npm", "git", "ca-certificates", "curl"
 @pytest.mark.parametrize("target", FINAL)
 def test_apt_packages_match_ci(target, ci_commands):
     ci = apt_packages(ci_commands)
-    assert ci, "no `apt-get install` in .ci/run"
+    assert ci, "no `apt-get install` in scripts/install.sh"
     image = apt_packages(_image_commands(target))
     missing = ci - CI_TEST_TOOLS - image
     assert not missing, f"CI installs {sorted(missing)}, the {target} image does not"
