@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--preset", help="network for every benchmark (default paper; cpu-small with --quick)")
     al.add_argument("--plot", default="throughput.png")
     al.add_argument("--json")
+    al.add_argument("--readme", help="rewrite the performance table of this README (between fp-bench markers)")
 
     sub.add_parser("results", help="train/evaluate the results matrix and rebuild docs/RESULTS.md "
                    "(fp-bench results --help)", add_help=False)
@@ -137,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         raise AssertionError(args.cmd)
     result["machine"] = _machine()
     _write(result, args.json)
+    if args.cmd == "all" and args.readme:
+        from .report import render, update_readme
+        update_readme(args.readme, render(result, "fp-bench " + " ".join(argv)))
     return 0
 
 

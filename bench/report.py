@@ -1,0 +1,60 @@
+"""Markdown for the README's performance section, generated from `fp-bench all` JSON.
+
+`fp-bench all --readme README.md` replaces the text between the two markers below with the new table,
+so the figures in the README are always the output of one run of the command it names.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+START, END = "<!-- fp-bench:start -->", "<!-- fp-bench:end -->"
+
+
+def _f(x: float, digits: int = 1) -> str:
+    return f"{x:.{digits}f}"
+
+
+def render(r: dict, command: str) -> str:
+    m, n, s, t, p = r["machine"], r["nfe"], r["serve"], r["throughput"], r["pipeline"]
+    pts = {q["streams"]: q for q in t["points"]}
+    lines = [
+        f"Measured by `{command}` on {m['date']}: {m['machine']} CPU, torch {m['torch']}, "
+        f"{m['threads']} torch thread(s), preset `{r['preset']}` (random weights; speed does not depend on them). "
+        "Medians; every ratio comes from variants interleaved in the same run.",
+        "",
+        "| figure | value |",
+        "|---|---|",
+        f"| one-step FlowPolicy, batch 1 (plain eager) | {_f(n['flowpolicy_ms'])} ms |",
+        f"| DDIM-10 baseline, batch 1 (plain eager) | {_f(n['ddim10_ms'])} ms ({_f(n['speedup'])}x slower) |",
+        f"| one-step FlowPolicy, batch 1, folded network | {_f(n['optimized_ms'])} ms "
+        f"({_f(n['speedup_vs_plain_b1'], 2)}x vs plain, max action diff {n['max_abs_diff']:.1e}) |",
+        f"| batch 32, plain -> folded | {_f(t['plain_b32_ms'])} -> {_f(t['optimized_b32_ms'])} ms "
+        f"({_f(t['speedup_vs_plain_b32'], 2)}x) |",
+        f"| Act over gRPC, one stream (p50 / p99) | {_f(s['grpc_p50_ms'], 2)} / {_f(s['grpc_p99_ms'], 2)} ms |",
+        f"| same call in-process (p50) | {_f(s['inproc_p50_ms'], 2)} ms |",
+        f"| bare gRPC ping-pong, same payload (p50) | {_f(s['floor_p50_ms'], 3)} ms |",
+        f"| serving overhead / transport floor | {_f(s['overhead_ratio'], 2)} |",
+        f"| batching gain at {t['reference_streams']} streams (on / off) | {_f(t['batching_gain'], 2)}x |",
+        f"| served / bare forward at {t['reference_streams']} streams | {_f(t['efficiency'], 2)} |",
+        f"| observation step at 128x128 / 84x84 (step + render + cloud + crop + FPS) | "
+        f"{_f(p['128']['total_ms'], 2)} / {_f(p['84']['total_ms'], 2)} ms |",
+    ]
+    for run in r["train"]["runs"]:
+        lines.append(f"| training, {run['preset']} {run['method']}, {run['n_points']} points, batch {run['batch_size']} | "
+                     f"{_f(run['steps_per_s'], 2)} steps/s |")
+    lines += ["", "| streams | actions/s batching on | off | mean batch | p50 ms on | p99 ms on |", "|---|---|---|---|---|---|"]
+    for k in sorted(pts):
+        q = pts[k]
+        lines.append(f"| {k} | {_f(q['served_actions_per_s_on'])} | {_f(q['served_actions_per_s_off'])} | "
+                     f"{_f(q['mean_batch_size'])} | {_f(q['p50_ms_on'])} | {_f(q['p99_ms_on'])} |")
+    return "\n".join(lines)
+
+
+def update_readme(path: str | Path, markdown: str) -> None:
+    path = Path(path)
+    text = path.read_text()
+    if START not in text or END not in text:
+        raise ValueError(f"{path}: no {START} ... {END} markers to replace")
+    head, rest = text.split(START, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{START}\n{markdown}\n{END}{tail}")
