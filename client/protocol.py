@@ -21,6 +21,9 @@ CHANNEL_OPTIONS = [
     ("grpc.keepalive_time_ms", 20_000),     # notice a dead server on an idle stream
     ("grpc.keepalive_timeout_ms", 10_000),
     ("grpc.max_receive_message_length", 64 << 20),
+    # One subchannel per resolved address (e.g. dns:///fp-serve.<ns>.svc.cluster.local:50051 behind a
+    # headless Service: one per pod) and streams spread over them; pick_first would pin all to one.
+    ("grpc.lb_policy_name", "round_robin"),
 ]
 
 

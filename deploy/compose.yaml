@@ -22,11 +22,13 @@ services:
   fp-serve:
     <<: *image
     # Entry point (image): fp-serve --host 0.0.0.0 --port 50051 --metrics-port 9090
-    command: ["--ckpt", "/models/${FP_CKPT:-door-open.pt}", "--grace", "10"]
+    # Also serves zenoh on 7447 (workers: `--server zenoh/tcp/fp-serve:7447` to use it).
+    command: ["--ckpt", "/models/${FP_CKPT:-door-open.pt}", "--grace", "10", "--zenoh-listen", "tcp/0.0.0.0:7447"]
     volumes:
       - ${FP_MODELS_DIR:-../runs}:/models:ro
     ports:
       - "50051:50051"
+      - "7447:7447"
     # --grace 10 for in-flight requests, plus margin before Docker sends SIGKILL.
     stop_grace_period: 15s
     # The image's HEALTHCHECK probes grpc.health.v1; workers start once it reports SERVING.

@@ -6,6 +6,9 @@ and the Prometheus endpoint, over an Engine of already loaded (and warmed) model
     ...
     await server.stop()             # NOT_SERVING, drain in-flight within options.grace, stop
 
+With `zenoh_listen` / `zenoh_connect` set, the same engine (and batchers) also serves zenoh
+queries (flowpolicy.server.zenoh_transport); the drain covers both transports.
+
 `BackgroundServer` runs the same thing on its own event loop thread (tests, benchmarks).
 """
 
@@ -51,6 +54,16 @@ class ServeOptions:
     tls_key: str | None = None
     tls_client_ca: str | None = None  # require and verify client certificates (mTLS)
     auth_tokens: tuple[str, ...] = ()
+    # GOAWAY after this long (gRPC adds +-10% jitter): clients re-resolve DNS and reach new pods.
+    # Streams already open finish on the old connection (no grace limit). 0 = connections live on.
+    max_connection_age_s: float = 300.0
+    zenoh_listen: tuple[str, ...] = ()   # zenoh endpoints to listen on, e.g. ("tcp/0.0.0.0:7447",)
+    zenoh_connect: tuple[str, ...] = ()  # zenoh routers / peers to connect to
+    zenoh_config: str | None = None      # a zenoh JSON5 config file (auth, TLS, scouting, ...)
+
+    @property
+    def zenoh(self) -> bool:
+        return bool(self.zenoh_listen or self.zenoh_connect or self.zenoh_config)
 
 
 def _read_pem(path: str, what: str) -> bytes:
@@ -85,6 +98,7 @@ class PolicyServer:
         self._server: grpc.aio.Server | None = None
         self._health: health.aio.HealthServicer | None = None
         self.servicer: PolicyServicer | None = None
+        self.zenoh = None  # flowpolicy.server.zenoh_transport.ZenohTransport when serving zenoh
 
     async def start(self) -> None:
         opts = self.options
@@ -92,13 +106,17 @@ class PolicyServer:
         self.engine = Engine(self.models, opts.batching, self.metrics)
         self.servicer = PolicyServicer(self.engine, self.metrics)
         interceptors = [BearerTokenInterceptor(list(opts.auth_tokens))] if opts.auth_tokens else []
-        self._server = grpc.aio.server(interceptors=interceptors, options=[
+        server_options = [
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
             ("grpc.keepalive_time_ms", 30_000),  # find clients that vanished without closing TCP
             ("grpc.keepalive_timeout_ms", 10_000),
             ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
             ("grpc.keepalive_permit_without_calls", 1),
-        ])
+        ]
+        if opts.max_connection_age_s > 0:
+            # No max_connection_age_grace_ms: its default is unlimited, so running episodes are never cut.
+            server_options.append(("grpc.max_connection_age_ms", max(1, int(opts.max_connection_age_s * 1e3))))
+        self._server = grpc.aio.server(interceptors=interceptors, options=server_options)
         pb_grpc.add_PolicyServiceServicer_to_server(self.servicer, self._server)
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, self._server)
@@ -115,13 +133,26 @@ class PolicyServer:
         self.port = port
         self.engine.start()
         await self._server.start()
-        if opts.metrics_port >= 0:
-            try:
-                self.metrics_port = self.metrics.serve_http(opts.host, opts.metrics_port)
-            except OSError as e:
-                await self._server.stop(0)
-                self.engine.stop()
-                raise ServeError(f"cannot serve /metrics on {opts.host}:{opts.metrics_port} ({e.strerror})") from None
+        try:
+            if opts.metrics_port >= 0:
+                try:
+                    self.metrics_port = self.metrics.serve_http(opts.host, opts.metrics_port)
+                except OSError as e:
+                    raise ServeError(f"cannot serve /metrics on {opts.host}:{opts.metrics_port} "
+                                     f"({e.strerror})") from None
+            if opts.zenoh:
+                from flowpolicy.server import zenoh_transport
+                try:
+                    self.zenoh = await zenoh_transport.start(
+                        self.engine, self.metrics, opts.zenoh_listen, connect=opts.zenoh_connect,
+                        config_file=opts.zenoh_config)
+                except zenoh_transport.ZenohStartError as e:
+                    raise ServeError(str(e)) from None
+        except BaseException:
+            await self._server.stop(0)
+            self.engine.stop()
+            self.metrics.close()
+            raise
         for service in ("", SERVICE_NAME):
             await self._health.set(service, health_pb2.HealthCheckResponse.SERVING)
         log.info("serving %s on %s:%d", ", ".join(self.models), opts.host, self.port)
@@ -135,7 +166,10 @@ class PolicyServer:
         await self._health.enter_graceful_shutdown()  # NOT_SERVING for every service, watchers told
         self.engine.begin_drain()
         self.servicer.begin_drain()
-        drained = await self.engine.wait_idle(grace)
+        drained = await self.engine.wait_idle(grace)  # zenoh queries go through the engine too
+        if self.zenoh is not None:
+            await self.zenoh.close(max(0.5, grace - (time.monotonic() - t0)))
+            self.zenoh = None
         await self._server.stop(max(0.0, grace - (time.monotonic() - t0)))
         self.engine.stop()
         self.metrics.close()

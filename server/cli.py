@@ -65,7 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
     p.add_argument("--tls-client-ca", help="PEM CA bundle: require client certificates signed by it (mTLS)")
     p.add_argument("--auth-token-file", help="require 'authorization: Bearer <token>' (one token per line)")
-    p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="also serve over zenoh, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--max-connection-age-s", type=_non_negative_float, default=300.0,
+                   help="GOAWAY a client connection after this long so clients re-resolve and find new "
+                        "replicas; open streams finish first (0 = off)")
+    p.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", default=[],
+                   help="also serve over zenoh, listening here, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=[],
+                   help="zenoh router or peer to connect to, e.g. tcp/zenohd:7447 (repeatable)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="zenoh JSON5 config (authentication, TLS, scouting); without it multicast scouting is off")
     p.add_argument("--ready-file", help='write {"port": .., "metrics_port": ..} here once serving')
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
@@ -123,14 +131,10 @@ def _write_ready(path: str, port: int, metrics_port: int | None) -> None:
 
 
 async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> None:
+    # With zenoh endpoints in opts, start() also opens the zenoh transport over the same engine
+    # (and so the same batchers), and stop() drains both.
     server = PolicyServer(models, opts)
     await server.start()
-    zenoh = None
-    if args.zenoh_listen:
-        # Contract for the zenoh transport module: start(engine, metrics, endpoint) -> object with
-        # async close(); it shares the engine (and so the batchers) with the gRPC servicer.
-        from flowpolicy.server import zenoh_transport
-        zenoh = await zenoh_transport.start(server.engine, server.metrics, args.zenoh_listen)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     signals = 0
@@ -147,7 +151,8 @@ async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> N
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, on_signal, sig)
     metrics = f", metrics on {opts.host}:{server.metrics_port}/metrics" if server.metrics_port else ""
-    print(f"fp-serve: serving {', '.join(models)} on {opts.host}:{server.port}{metrics}", flush=True)
+    zenoh = f", zenoh on {' '.join(opts.zenoh_listen or opts.zenoh_connect)}" if opts.zenoh else ""
+    print(f"fp-serve: serving {', '.join(models)} on {opts.host}:{server.port}{metrics}{zenoh}", flush=True)
     if args.ready_file:
         _write_ready(args.ready_file, server.port, server.metrics_port)
     try:
@@ -155,8 +160,6 @@ async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> N
     finally:
         if args.ready_file:
             Path(args.ready_file).unlink(missing_ok=True)
-        if zenoh is not None:
-            await zenoh.close()
         drained = await server.stop(opts.grace)
         log.info("stopped (%s)", "all in-flight requests answered" if drained else "grace period ran out")
 
@@ -170,16 +173,31 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--port {args.port}: expected 0..65535")
         if not -1 <= args.metrics_port <= 65535:
             raise UsageError(f"--metrics-port {args.metrics_port}: expected -1..65535")
-        if args.zenoh_listen:
+        zenoh = bool(args.zenoh_listen or args.zenoh_connect or args.zenoh_config)
+        if zenoh:
             import importlib.util
-            if importlib.util.find_spec("flowpolicy.server.zenoh_transport") is None:
-                raise UsageError("--zenoh-listen: this build has no zenoh transport")
+            if importlib.util.find_spec("zenoh") is None:
+                raise UsageError("--zenoh-listen: this build has no zenoh transport (pip install eclipse-zenoh)")
+            if args.zenoh_config and not Path(args.zenoh_config).is_file():
+                raise UsageError(f"--zenoh-config {args.zenoh_config}: no such file")
+            if args.auth_token_file and not args.zenoh_config:
+                # Bearer tokens guard gRPC only: zenoh would be an open side door.
+                raise UsageError("--auth-token-file does not guard the zenoh transport; secure zenoh with "
+                                 "its own authentication or access control in --zenoh-config")
         tokens = tuple(read_tokens(args.auth_token_file)) if args.auth_token_file else ()
         opts = ServeOptions(
             host=args.host, port=args.port, metrics_port=args.metrics_port,
             batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue),
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
-            auth_tokens=tokens)
+            auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
+            zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),
+            zenoh_config=args.zenoh_config)
+        if zenoh:
+            from flowpolicy.client.zenoh_keys import zenoh_config
+            try:  # bad endpoints or config file: one line, before the (slow) model loading
+                zenoh_config(listen=opts.zenoh_listen, connect=opts.zenoh_connect, config_file=opts.zenoh_config)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
         from flowpolicy.server.app import server_credentials
         server_credentials(opts)  # check TLS files before the (slow) model loading
         models = load_models(args.ckpt, args.device, args.max_batch_size, args.backend)

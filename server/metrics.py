@@ -52,13 +52,20 @@ class ServerMetrics:
             registry=r)
         self._http = None
         self._http_thread: threading.Thread | None = None
+        self._models: list[str] = []
+        self._transports: list[str] = ["grpc"]
 
     # ---- wiring ------------------------------------------------------------------------------
     def set_model_info(self, d: "ModelDescription") -> None:
         self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1)
-        for transport in ("grpc",):  # present from the start, so rate() has a zero baseline
-            self.requests.labels(d.name, "OK", transport)
-            self.request_duration.labels(d.name, transport)
+        self._models.append(d.name)
+        for transport in self._transports:
+            self._baseline(d.name, transport)
+
+    def _baseline(self, model: str, transport: str) -> None:
+        """Series present from the start, so that rate() has a zero baseline."""
+        self.requests.labels(model, "OK", transport)
+        self.request_duration.labels(model, transport)
 
     def track_queue(self, model: str, batcher: "DynamicBatcher") -> None:
         self.queue_depth.labels(model).set_function(lambda: batcher.depth)
@@ -78,8 +85,13 @@ class ServerMetrics:
         return on_batch
 
     def transport(self, transport: str) -> None:
-        """Declare a transport so its active-streams gauge reads 0 before the first stream."""
+        """Declare a transport ("grpc", "zenoh"): its active-streams gauge reads 0 before the first
+        stream (a zenoh session counts as a stream) and its request series exist for every model."""
         self.active_streams.labels(transport).set(0)
+        if transport not in self._transports:
+            self._transports.append(transport)
+            for model in self._models:
+                self._baseline(model, transport)
 
     # ---- per request / stream ----------------------------------------------------------------
     def observe_request(self, model: str | None, transport: str, code: str, duration_s: float | None) -> None:

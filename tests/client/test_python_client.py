@@ -108,9 +108,12 @@ def test_reconnects_with_backoff_and_says_the_history_restarted(tiny_checkpoint)
     second.start()  # same address, a new server: it knows nothing of the old stream
     try:
         assert s.act(*obs).shape == (3, 4)
-        assert s.reconnects == 1 and s.history_restarted
+        # round_robin reconnects a lost subchannel with gRPC's own backoff (1 s at first): stream
+        # attempts made before it is READY again fail fast and count as reopened streams too.
+        reconnects = s.reconnects
+        assert reconnects >= 1 and s.history_restarted
         s.act(*obs)
-        assert not s.history_restarted
+        assert not s.history_restarted and s.reconnects == reconnects
     finally:
         c.close()
         second.stop(grace=1)

@@ -81,6 +81,9 @@ def test_server_command_and_grace():
     assert any(ckpt.startswith(t + "/") for t in mount_targets), f"{ckpt} is on no mounted volume"
     port = args[args.index("--port") + 1]
     assert f"{port}:{port}" in server["ports"]
+    if "--zenoh-listen" in args:  # tcp/0.0.0.0:7447 -> published as 7447:7447
+        zenoh_port = args[args.index("--zenoh-listen") + 1].rsplit(":", 1)[1]
+        assert f"{zenoh_port}:{zenoh_port}" in server["ports"]
 
 
 def test_worker_command_points_at_the_server():

@@ -90,7 +90,8 @@ def test_deployment_probes_ports_and_args_agree():
     args = c["args"]
     assert set(flags_in(args)) <= contract_flags()
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert ports == {"grpc": int(arg(args, "--port")), "metrics": int(arg(args, "--metrics-port"))}
+    zenoh_port = int(arg(args, "--zenoh-listen").rsplit(":", 1)[1])  # tcp/0.0.0.0:7447
+    assert ports == {"grpc": int(arg(args, "--port")), "metrics": int(arg(args, "--metrics-port")), "zenoh": zenoh_port}
     assert arg(args, "--host") == "0.0.0.0"
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         assert c[probe]["grpc"]["port"] == ports["grpc"], probe  # the grpc.health.v1 service

@@ -1,4 +1,4 @@
-# fp-serve pods. The container ports, probe ports and --port/--metrics-port must agree, and
+# fp-serve pods. The container ports, probe ports and --port/--metrics-port/--zenoh-listen must agree, and
 # terminationGracePeriodSeconds must cover the preStop pause plus --grace (tests/deploy checks both).
 apiVersion: apps/v1
 kind: Deployment
@@ -67,6 +67,9 @@ spec:
             - "256"
             - --grace
             - "10"
+            # The robot data plane: each model also as the zenoh queryable flowpolicy/<model>/act.
+            - --zenoh-listen
+            - tcp/0.0.0.0:7447
           env:
             - name: FP_DEVICE
               value: cpu
@@ -84,6 +87,9 @@ spec:
               protocol: TCP
             - name: metrics
               containerPort: 9090
+              protocol: TCP
+            - name: zenoh
+              containerPort: 7447
               protocol: TCP
           # Native gRPC probes on grpc.health.v1: SERVING only after every checkpoint is loaded and
           # warmed up, NOT_SERVING as soon as SIGTERM starts the drain.

@@ -1,7 +1,10 @@
 # Headless: DNS returns one A record per ready pod, and gRPC clients with the round_robin policy
 # (`dns:///fp-serve.<namespace>.svc.cluster.local:50051`) open a connection to each and spread streams
 # over them. A ClusterIP (L4) Service would balance TCP connections, and a gRPC channel is one
-# long-lived HTTP/2 connection: every stream of a client would stay pinned to one pod.
+# long-lived HTTP/2 connection: every stream of a client would stay pinned to one pod. fp-serve's
+# --max-connection-age-s (default 300) makes clients re-resolve, so they also find pods added later.
+# zenoh: a robot connects to `tcp/fp-serve.<namespace>.svc.cluster.local:7447` (one pod per resolved
+# name), or every pod connects (--zenoh-connect) to a zenoh router that the robots share.
 apiVersion: v1
 kind: Service
 metadata:
@@ -24,3 +27,7 @@ spec:
       targetPort: 9090
       protocol: TCP
       appProtocol: http
+    - name: zenoh
+      port: 7447
+      targetPort: 7447
+      protocol: TCP
