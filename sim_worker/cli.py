@@ -28,7 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--task", required=True, help="Metaworld or Adroit task (assembly, door-open-v3, adroit-pen, ...)")
-    p.add_argument("--server", default="127.0.0.1:50051", help="policy server host:port (default 127.0.0.1:50051)")
+    p.add_argument("--server", default="127.0.0.1:50051",
+                   help="policy server: host:port (gRPC, default 127.0.0.1:50051) or zenoh/<endpoint>, "
+                        "e.g. zenoh/tcp/127.0.0.1:7447")
     p.add_argument("--model", help="model name on the server (default: the only one served)")
     p.add_argument("--episodes", type=int, default=20, help="episodes in total (default 20)")
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with its own stream (default 1)")
@@ -49,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _connect(args):
-    from flowpolicy.client import PolicyClient
+    from flowpolicy.client import connect
 
     token = None
     if args.token_file:
@@ -59,7 +61,7 @@ def _connect(args):
     if args.tls_ca:
         with open(args.tls_ca, "rb") as f:
             ca = f.read()
-    return PolicyClient(args.server, token=token, root_certificates=ca, timeout_s=args.timeout)
+    return connect(args.server, token=token, root_certificates=ca, timeout_s=args.timeout)
 
 
 def _prepare(args, client):

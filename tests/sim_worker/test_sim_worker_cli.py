@@ -91,3 +91,31 @@ def test_console_script_exit_status(tmp_path):
     r = subprocess.run([sys.executable, "-m", "flowpolicy.sim_worker.cli", "--task", "nope", "--server", "127.0.0.1:1"],
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 1 and r.stderr.strip().startswith("sim_worker: error: unknown task 'nope'")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:  # zenoh cannot listen on port 0 and report the port: pick a free one
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_runs_episodes_over_zenoh(tiny_checkpoint, tmp_path):
+    zport = _free_port()
+    ready = tmp_path / "ready.json"
+    proc = subprocess.Popen([sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", tiny_checkpoint, "--port", "0",
+                             "--metrics-port", "-1", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+                             "--ready-file", str(ready)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not ready.exists():
+            assert proc.poll() is None, proc.stderr.read()[-2000:]
+            assert time.monotonic() < deadline, "fp-serve not ready within 120 s"
+            time.sleep(0.05)  # polling for the ready file, not a timed wait
+        out = tmp_path / "z.json"
+        assert _exit_code(["--task", "door-open", "--server", f"zenoh/tcp/127.0.0.1:{zport}", "--episodes", "1",
+                           "--max-steps", "6", "--json", str(out)]) == 0
+        s = json.loads(out.read_text())
+        assert s["n_episodes"] == 1 and s["episodes"][0]["length"] == 6 and s["latency_ms"]["n"] == 2
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
