@@ -93,9 +93,9 @@ class RequestIds:
 
 
 def build_request(rid: str, model: str | None, points, agent_pos, *, reset: bool, timeout_s: float | None,
-                  noise_seed: int | None) -> pb.ActRequest:
+                  noise_seed: int | None, observe_only: bool = False) -> pb.ActRequest:
     req = pb.ActRequest(
-        request_id=rid, model=model or "", reset=reset,
+        request_id=rid, model=model or "", reset=reset, observe_only=observe_only,
         observation=pb.Observation(points=encode(points, "points", 2), agent_pos=encode(agent_pos, "agent_pos", 1)),
         timeout_ms=max(1, int(timeout_s * 1000)) if timeout_s else 0)
     if noise_seed is not None:

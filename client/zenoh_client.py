@@ -170,10 +170,19 @@ class ZenohPolicySession:
     def act(self, points: np.ndarray, agent_pos: np.ndarray, *, noise_seed: int | None = None,
             timeout_s: float | None = None) -> np.ndarray:
         """points (N, 3), agent_pos (Ds,) -> actions (executed_steps, Da) float32."""
+        return self._send(points, agent_pos, noise_seed, timeout_s, observe_only=False)
+
+    def observe(self, points: np.ndarray, agent_pos: np.ndarray, *, timeout_s: float | None = None) -> None:
+        """Push a frame into this session's history on the server without inference: the frames of the
+        steps between two act() calls, so that the policy sees consecutive frames as in training."""
+        self._send(points, agent_pos, None, timeout_s, observe_only=True)
+
+    def _send(self, points: np.ndarray, agent_pos: np.ndarray, noise_seed: int | None, timeout_s: float | None,
+              observe_only: bool) -> np.ndarray:
         timeout = self.client.timeout_s if timeout_s is None else timeout_s
         rid = self._ids.next()
         req = build_request(rid, self.model, points, agent_pos, reset=self._reset, timeout_s=timeout,
-                            noise_seed=noise_seed)
+                            noise_seed=noise_seed, observe_only=observe_only)
         payload = req.SerializeToString()
         deadline = time.monotonic() + timeout
         attempt = 0

@@ -42,6 +42,7 @@ class ActInput:
     reset: bool
     timeout_s: float | None
     noise_seed: int | None
+    observe_only: bool = False
 
 
 def encode_tensor(array: np.ndarray) -> pb.Tensor:
@@ -107,6 +108,7 @@ def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActI
         reset=bool(msg.reset),
         timeout_s=msg.timeout_ms / 1000.0 if msg.timeout_ms else None,
         noise_seed=int(msg.noise_seed) if msg.HasField("noise_seed") else None,
+        observe_only=bool(msg.observe_only),
     )
 
 

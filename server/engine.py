@@ -52,6 +52,13 @@ class ActResult:
     server_s: float
     batch_size: int
     history_reset: bool
+    observe_only: bool = False
+
+    @property
+    def latency_s(self) -> float | None:
+        """What the request-duration histogram records: observe-only frames cost no inference and
+        would drag the latency quantiles towards zero, so they are counted but not timed."""
+        return None if self.observe_only else self.server_s
 
 
 @dataclass
@@ -158,6 +165,12 @@ class Engine:
         if reset:
             hist.reset()
         hist.push(inp.points, inp.agent_pos)
+        if inp.observe_only:
+            return ActResult(
+                request_id=inp.request_id, model=inp.model, version=model.description.version,
+                actions=np.zeros((0, model.spec.action_dim), np.float32), queue_wait_s=0.0, compute_s=0.0,
+                server_s=time.monotonic() - received, batch_size=0, history_reset=reset, observe_only=True,
+            )
         points, agent_pos = hist.stacked()  # fresh arrays: safe to hand to the worker thread
         if inp.timeout_s is not None:
             req_deadline = received + inp.timeout_s

@@ -151,8 +151,8 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             log.exception("stream %d: request %r failed", sid, rid)
             return self._error(rid, label, grpc.StatusCode.INTERNAL, "internal server error (logged on the server)")
         if self.metrics:
-            self.metrics.observe_request(result.model, TRANSPORT, "OK", result.server_s)
-        return _ok_response(result)
+            self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
+        return ok_response(result)
 
     def _error(self, rid: str, label: str | None, code: grpc.StatusCode, message: str) -> pb.ActResponse:
         if self.metrics:
@@ -170,7 +170,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         return None
 
 
-def _ok_response(r: ActResult) -> pb.ActResponse:
+def ok_response(r: ActResult) -> pb.ActResponse:
     return pb.ActResponse(
         request_id=r.request_id, status=pb.Status(code=0), actions=encode_tensor(r.actions),
         model=r.model, model_version=r.version, history_reset=r.history_reset,

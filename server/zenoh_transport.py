@@ -41,7 +41,7 @@ from flowpolicy.server.codec import decode_act_request
 from flowpolicy.server.engine import Engine
 from flowpolicy.server.errors import InvalidArgument, ServingError
 from flowpolicy.server.metrics import ServerMetrics
-from flowpolicy.server.servicer import _ok_response, model_info_pb
+from flowpolicy.server.servicer import model_info_pb, ok_response
 from flowpolicy.v1 import policy_pb2 as pb
 
 log = logging.getLogger(__name__)
@@ -235,8 +235,8 @@ class ZenohTransport:
                                   model=model)
             return resp.SerializeToString(), False, "ActResponse"
         if self.metrics:
-            self.metrics.observe_request(result.model, TRANSPORT, "OK", result.server_s)
-        return _ok_response(result).SerializeToString(), False, "ActResponse"
+            self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
+        return ok_response(result).SerializeToString(), False, "ActResponse"
 
     def _done(self) -> None:
         with self._count_lock:

@@ -33,20 +33,22 @@ class Observation(_message.Message):
     def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., agent_pos: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("request_id", "model", "observation", "reset", "timeout_ms", "noise_seed")
+    __slots__ = ("request_id", "model", "observation", "reset", "timeout_ms", "noise_seed", "observe_only")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     RESET_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
     NOISE_SEED_FIELD_NUMBER: _ClassVar[int]
+    OBSERVE_ONLY_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     model: str
     observation: Observation
     reset: bool
     timeout_ms: int
     noise_seed: int
-    def __init__(self, request_id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., reset: _Optional[bool] = ..., timeout_ms: _Optional[int] = ..., noise_seed: _Optional[int] = ...) -> None: ...
+    observe_only: bool
+    def __init__(self, request_id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., reset: _Optional[bool] = ..., timeout_ms: _Optional[int] = ..., noise_seed: _Optional[int] = ..., observe_only: _Optional[bool] = ...) -> None: ...
 
 class Status(_message.Message):
     __slots__ = ("code", "message")
