@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 from .results_matrix import DECLARED, SHIPPED, Layout, Run, Settings, parse_run, with_overrides
-from .results_stages import (ResultsError, RunLock, ensure_evaluated, ensure_expert, ensure_trained,
-                             read_ckpt_header, record_run, ship)
+from .results_stages import (ResultsError, RunLock, ensure_evaluated, ensure_expert, ensure_per_call,
+                             ensure_trained, read_ckpt_header, record_run, ship)
 
 PROG = "fp-bench results"
 
@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             for r, dest in ships.items():
                 if lay.result(r).exists():
                     ship(r, dest, lay, log)
+                    ensure_per_call(r, s, lay, dest, log)
         # The report always covers the whole declared matrix (so unrun rows show as pending) plus any extra runs.
         results_report.build(lay, list(dict.fromkeys([*DECLARED, *runs])), s,
                              shipped={r: str(p) for r, p in ships.items()})

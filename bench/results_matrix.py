@@ -23,7 +23,7 @@ METHODS = ("flowpolicy", "ddim")
 class Settings:
     """What every run of one matrix shares: the same data, network, budget and evaluation episodes."""
     preset: str = "cpu-small"
-    steps: int = 3000
+    steps: int = 1500
     batch_size: int = 64
     n_points: int = 512
     demos: int = 10                  # training demos; one more episode is collected and held out (learning curve)
@@ -32,7 +32,7 @@ class Settings:
     episodes: int = 20               # per evaluation seed
     max_steps: int | None = None     # episode length (None: the task family's, 200 for Metaworld)
     eval_every: int = 250            # held-out action-MSE points of the learning curve
-    threads: int = 2
+    threads: int = 1                  # runs go side by side on a shared CPU: one intra-op thread each
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "n_points", "demos", "episodes", "eval_every", "threads"):
@@ -82,6 +82,14 @@ DECLARED: tuple[Run, ...] = (
 SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-open.pt"}
 
 
+# What happened to a run that its JSON does not say; printed under the table.
+NOTES: dict[Run, str] = {
+    Run("door-open", "ddim", 0): (
+        "started with a 3000-step budget, stopped after its step-500 checkpoint and resumed with --steps 1500 "
+        "(steps 1-500 are the same either way: the 500 warm-up steps and the batches do not depend on the total)"),
+}
+
+
 def parse_run(text: str) -> Run:
     """"door-open/flowpolicy/s0" or "door-open/ddim/1" or "door-open/ddim" (seed 0) -> Run."""
     parts = text.strip().split("/")
@@ -113,6 +121,9 @@ class Layout:
     def eval_json(self, run: Run) -> Path:
         return self.work / run.task / f"{run.method}-s{run.seed}.eval.json"
 
+    def per_call_eval_json(self, run: Run) -> Path:
+        return self.work / run.task / f"{run.method}-s{run.seed}.eval-per-call.json"
+
     def expert_eval_json(self, task: str, seed: int) -> Path:
         return self.work / task / f"expert-seed{seed}.eval.json"
 
@@ -141,6 +152,15 @@ def eval_argv(run: Run, s: Settings, lay: Layout) -> list[str]:
     argv = ["--ckpt", str(lay.ckpt(run)), "--task", run.task, "--episodes", str(s.episodes),
             "--seeds", ",".join(map(str, s.eval_seeds)), "--json", str(lay.eval_json(run)), "--no-progress"]
     return argv + (["--max-steps", str(s.max_steps)] if s.max_steps else [])
+
+
+def per_call_eval_argv(run: Run, s: Settings, lay: Layout, ckpt: Path) -> list[str]:
+    """The same episodes with one history frame per call, as a policy server sees them (sim_worker),
+    on `ckpt` (the shipped file)."""
+    argv = eval_argv(run, s, lay)
+    argv[argv.index("--ckpt") + 1] = str(ckpt)
+    argv[argv.index("--json") + 1] = str(lay.per_call_eval_json(run))
+    return argv + ["--history", "per-call"]
 
 
 def expert_argv(task: str, seed: int, s: Settings, lay: Layout) -> list[str]:

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import fields
 from pathlib import Path
 
-from .results_matrix import Layout, Run, Settings
+from .results_matrix import NOTES, Layout, Run, Settings
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
 
@@ -91,8 +92,42 @@ def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: li
     return lines
 
 
+def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
+    """The goal (FlowPolicy >= 90% mean over the tasks and >= DDIM at equal budget), checked, shortfalls named."""
+    import numpy as np
+    lines = []
+    by = {(t, m): [rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (t, m)]
+          for t in tasks for m in ("flowpolicy", "ddim")}
+    done = [t for t in tasks if by[(t, "flowpolicy")]]
+    missing = [t for t in tasks if not by[(t, "flowpolicy")]]
+    if done:
+        fp = float(np.mean([np.mean(by[(t, "flowpolicy")]) for t in done]))
+        verdict = "meets" if fp >= 0.9 and not missing else ("is below" if fp < 0.9 else "meets, so far,")
+        lines.append(f"- FlowPolicy's mean success over the finished task(s) ({', '.join(done)}) is {100 * fp:.1f}%: "
+                     f"it {verdict} the 90% goal" + (f"; not run yet: {', '.join(missing)}." if missing else "."))
+    else:
+        lines.append("- No FlowPolicy run has finished yet.")
+    for t in done:
+        f = float(np.mean(by[(t, "flowpolicy")]))
+        if by[(t, "ddim")]:
+            d = float(np.mean(by[(t, "ddim")]))
+            rel = "at least as high as" if f >= d else "below"
+            lines.append(f"- {t}: FlowPolicy {100 * f:.1f}% is {rel} the DDIM baseline's {100 * d:.1f}% at the same budget.")
+        else:
+            lines.append(f"- {t}: the DDIM baseline has not been run yet.")
+        if f < 0.9:
+            lines.append(f"- {t}: FlowPolicy falls short of 90%; the budget was not raised and nothing was tuned on the "
+                         "evaluation episodes (the next thing to try is a longer step budget, declared in "
+                         "`bench/results_matrix.py`).")
+    return lines
+
+
 def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None) -> Path:
     results, experts = load_results(lay.docs)
+    if results:                     # describe the protocol the records were made with, not today's defaults
+        rec_s = next(iter(results.values()))["settings"]
+        known = {f.name for f in fields(Settings)}
+        s = Settings(**{k: (tuple(v) if k == "eval_seeds" else v) for k, v in rec_s.items() if k in known})
     png = lay.report.with_name("results_learning_curves.png")
     has_plot = plot(results, png)
     tasks = list(dict.fromkeys([r.task for r in declared] + [r.task for r in results]))
@@ -103,8 +138,11 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "## Protocol", "",
            f"- Data: {s.demos} scripted-expert demos per task (`fp-collect`, demo layout stream, seed {s.demo_seed}), "
            f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud.",
-           f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW, EMA; the same for "
-           "both methods.",
+           f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW (cosine schedule, "
+           "500 warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
+           "The budget is sized for this 2-core CPU: a calibration run trained 2.3 FlowPolicy steps/s on the idle machine, so "
+           f"{s.steps} steps is ~{s.steps / 2.3 / 60:.0f} min idle; the wall times below are longer because the "
+           "machine was shared with other jobs.",
            f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
            f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "
            "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
@@ -116,6 +154,7 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "- Inference ms: median wall time of one policy call (observation history -> action chunk) at batch 1 inside "
            "`fp-eval`, 1 torch thread, on the shared machine below.", ""]
     out += ["## Summary (success %, fixed final checkpoint)", ""] + _summary_lines(results, experts, tasks) + [""]
+    out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
             "inference ms (p50) | training time | steps |", "|---|---|---|---|---|---|---|---|---|"]
@@ -128,6 +167,10 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
         if task in experts:
             ex = experts[task]
             out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - |")
+    # notes describe the declared matrix's runs: not a run made with other settings (e.g. a test's)
+    notes = [f"- `{r.label}`: {NOTES[r]}." for r in results if r in NOTES and results[r]["settings"] == Settings().to_dict()]
+    if notes:
+        out += ["", "Notes:", ""] + notes
     pending = [r for r in declared if r not in results]
     out += ["", "## Pending runs", ""]
     if pending:
@@ -144,8 +187,16 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
         out += ["", "## Shipped checkpoints", ""]
         for r, p in shipped.items():
             if r in results:
+                rec = results[r]
                 out.append(f"- `{p}`: run `{r.label}` (EMA weights; provenance, commands and evaluation inside the "
-                           f"file's header; source sha256 `{results[r]['checkpoint']['sha256'][:16]}...`)")
+                           f"file's header; source sha256 `{rec['checkpoint']['sha256'][:16]}...`)")
+                pc = rec.get("per_call")
+                if pc:
+                    out.append(f"  - served through `fp-serve` + `sim_worker`, the policy's history holds one frame per "
+                               f"Act call instead of the consecutive frames it was trained on; the shipped file on the "
+                               f"same {pc['episodes']} episodes that way (`fp-eval --history per-call`): "
+                               f"{_pct(pc['success_mean'], pc['success_std'])} ({pc['successes']}/{pc['episodes']}) "
+                               f"vs {_pct(rec['success_mean'], rec['success_std'])} with consecutive frames.")
     out += ["", "## Reproduce", "", "Everything above, resumably: `fp-bench results` (or `bench/results.sh`). "
             "Each row's own commands:", ""]
     for r in sorted(results, key=lambda r: (r.task, r.method, r.seed)):
