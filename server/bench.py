@@ -107,7 +107,7 @@ def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float
 
 def fp_serve(ckpt: Path, ready: Path, threads: int, max_batch: int, max_delay_ms: float):
     cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0",
-           "--metrics-port", "-1", "--max-batch-size", str(max_batch), "--max-delay-ms", str(max_delay_ms),
+           "--metrics-port", "-1", "--max-batch-size", str(max_batch), "--max-delay-ms", str(max_delay_ms), "--threads", str(threads),
            "--ready-file", str(ready), "--log-level", "WARNING"]
     return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)})
 

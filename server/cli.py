@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--backend", default="folded", choices=["folded", "eager"],
                    help="folded: convolutions reduced to their live taps for the horizon (exact, faster); eager: as trained")
+    p.add_argument("--threads", type=_positive_int, help="torch intra-op threads for CPU inference "
+                   "(default: torch's choice, one per core)")
     p.add_argument("--max-batch-size", type=_positive_int, default=32)
     p.add_argument("--max-delay-ms", type=_non_negative_float, default=2.0,
                    help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
@@ -200,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(str(e)) from None
         from flowpolicy.server.app import server_credentials
         server_credentials(opts)  # check TLS files before the (slow) model loading
+        if args.threads:
+            # One process per machine is the usual deployment; on a shared host, oversubscribed OpenMP
+            # threads spin against each other and latency collapses, so the count is a deliberate flag.
+            import torch
+            torch.set_num_threads(args.threads)
         models = load_models(args.ckpt, args.device, args.max_batch_size, args.backend)
         asyncio.run(serve(models, opts, args))
     except (UsageError, TokenFileError, ServeError) as e:
