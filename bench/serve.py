@@ -13,12 +13,13 @@ from flowpolicy.server import bench as server_bench
 from flowpolicy.server.models import Payload, ServedModel
 
 from .nfe import example_inputs, make_policies
-from .timing import interleaved, median_ms
+from .timing import interleaved, median_ms, torch_threads
 
 
 def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3) -> dict:
     """Act over gRPC vs the same call in-process vs a bare gRPC ping-pong of the same payload (asyncio)."""
-    r = server_bench.run(preset, n_points, threads, requests, 1.0, [], rounds)
+    with torch_threads(threads):  # the in-process reference runs with the servers' thread count
+        r = server_bench.run(preset, n_points, threads, requests, 1.0, [], rounds)
     lat = r["latency"]
     inproc, grpc, floor = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"]
     return {
@@ -61,11 +62,16 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
 
 def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
                duration_s: float = 6.0, rounds: int = 2, plot: str | None = None) -> dict:
-    r = server_bench.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
-    torch.set_num_threads(threads)
-    with tempfile.TemporaryDirectory() as tmp:
-        model = ServedModel.load(server_bench.make_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
-                                 device="cpu", max_batch_size=max(streams))
+    with torch_threads(threads):
+        r = server_bench.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
+        with tempfile.TemporaryDirectory() as tmp:
+            model = ServedModel.load(server_bench.make_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
+                                     device="cpu", max_batch_size=max(streams))
+        bare = {}
+        for on in r["throughput"]["batching_on"]:
+            b = max(1, int(round(on["mean_batch_size"])))
+            bare[b] = bare.get(b) or bare_forward(model, b)
+        b32 = plain_vs_folded_b32(preset, n_points)
     executed = model.spec.executed_steps
     points = []
     for on, off in zip(r["throughput"]["batching_on"], r["throughput"]["batching_off"]):
@@ -76,10 +82,10 @@ def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, str
             "served_actions_per_s_off": off["requests_per_s"] * executed,
             "mean_batch_size": on["mean_batch_size"], "p50_ms_on": on.get("p50_ms"), "p99_ms_on": on.get("p99_ms"),
             "p50_ms_off": off.get("p50_ms"), "p99_ms_off": off.get("p99_ms"),
-            "bare_batch": b, "bare_actions_per_s": bare_forward(model, b),
+            "bare_batch": b, "bare_actions_per_s": bare[b],
         })
     out = {"preset": preset, "n_points": n_points, "torch_threads": threads, "points": points,
-           "load_average": r["load_average"], **plain_vs_folded_b32(preset, n_points)}
+           "load_average": r["load_average"], **b32}
     at = {p["streams"]: p for p in points}
     ref = at.get(32) or points[-1]
     out["efficiency"] = ref["served_actions_per_s_on"] / ref["bare_actions_per_s"]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from typing import Callable
 
 import numpy as np
@@ -29,3 +30,16 @@ def interleaved(fns: dict[str, Callable[[], object]], runs: int, warmup: int = 3
 
 def median_ms(samples_s: list[float]) -> float:
     return float(np.median(samples_s) * 1000.0)
+
+
+@contextmanager
+def torch_threads(n: int):
+    """torch's intra-op thread count set to n inside the block and restored after: a benchmark called
+    from a longer-lived process (a test run, a notebook) must not change that process's setting."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -37,7 +37,9 @@ def test_cuda_request_without_a_gpu_is_one_clear_error(capsys, argv):
 
 def test_all_quick_writes_every_figure(tmp_path):
     out, plot = tmp_path / "all.json", tmp_path / "tp.png"
+    threads = torch.get_num_threads()
     assert cli.main(["all", "--quick", "--preset", "tiny", "--plot", str(plot), "--json", str(out)]) == 0
+    assert torch.get_num_threads() == threads  # benchmarks restore the calling process's thread count
     r = json.loads(out.read_text())
     assert {"flowpolicy_ms", "ddim10_ms", "speedup", "plain_ms", "optimized_ms"} <= set(r["nfe"])
     serve = r["serve"]
