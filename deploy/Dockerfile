@@ -61,7 +61,7 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     pip install . && rm -rf /src
 WORKDIR /home/flowpolicy
 USER 10001:10001
-EXPOSE 50051 9090
+EXPOSE 50051 9090 7447
 # Probes the standard grpc.health.v1 service (open even with --auth-token-file). Set FP_HEALTH_ADDR
 # when fp-serve listens on another port. Plain-text only: with --tls-cert use the orchestrator's probe.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
@@ -83,7 +83,7 @@ RUN --mount=type=cache,target=/root/.cache/pip \
     pip install . && rm -rf /src
 WORKDIR /home/flowpolicy
 USER 10001:10001
-EXPOSE 50051 9090
+EXPOSE 50051 9090 7447
 # Probes the standard grpc.health.v1 service (open even with --auth-token-file). Set FP_HEALTH_ADDR
 # when fp-serve listens on another port. Plain-text only: with --tls-cert use the orchestrator's probe.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \

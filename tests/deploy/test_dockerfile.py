@@ -127,7 +127,8 @@ def test_runs_as_non_root_with_fp_serve_entry_point(target):
     assert entry[0] == "fp-serve"
     assert set(flags_in(entry + cmd)) <= contract_flags()
     exposed = {int(p) for rest in stage.all("EXPOSE") for p in rest.split()}
-    assert {int(entry[entry.index("--port") + 1]), int(entry[entry.index("--metrics-port") + 1])} == exposed
+    # 7447: the zenoh port that compose and Kubernetes open with --zenoh-listen tcp/0.0.0.0:7447.
+    assert {int(entry[entry.index("--port") + 1]), int(entry[entry.index("--metrics-port") + 1]), 7447} == exposed
 
 
 def _healthcheck() -> list[str]:
