@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     nfe = sub.add_parser("nfe", help="one-step FlowPolicy vs DDIM-10, plain vs folded, batch 1")
-    nfe.add_argument("--preset", default="paper")
+    nfe.add_argument("--preset", default="paper", help="a preset, or several separated by commas (one run)")
     nfe.add_argument("--points", type=int, default=512)
     nfe.add_argument("--runs", type=int, default=30)
     nfe.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     al = sub.add_parser("all", help="every benchmark in one run, one JSON")
     al.add_argument("--quick", action="store_true", help="small settings: a few minutes on a 2-core CPU")
     al.add_argument("--preset", help="network for every benchmark (default paper; cpu-small with --quick)")
+    al.add_argument("--server-threads", type=int, default=2, help="torch threads of the servers and in-process references")
     al.add_argument("--plot", default="throughput.png")
     al.add_argument("--json")
     al.add_argument("--readme", help="rewrite the performance table of this README (between fp-bench markers)")
@@ -85,15 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run_all(quick: bool, preset: str | None, plot: str | None) -> dict:
+def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2) -> dict:
     from . import nfe, pipeline, serve, train_speed
     preset = preset or ("cpu-small" if quick else "paper")
     q = quick
     return {
         "quick": q, "preset": preset,
         "nfe": nfe.run(preset, 512, 5 if q else 30),
-        "serve": serve.serve(preset, 512, 2, 60 if q else 300, 2 if q else 3),
-        "throughput": serve.throughput(preset, 512, 2, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
+        "serve": serve.serve(preset, 512, threads, 60 if q else 300, 2 if q else 3),
+        "throughput": serve.throughput(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
                                        1 if q else 2, plot),
         "pipeline": pipeline.run(steps=30 if q else 200),
         "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20),
@@ -114,7 +115,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.cmd == "nfe":
         from . import nfe
-        result = nfe.run(args.preset, args.points, args.runs, args.device)
+        presets = args.preset.split(",")
+        if len(presets) == 1:
+            result = nfe.run(presets[0], args.points, args.runs, args.device)
+        else:
+            result = {"presets": [nfe.run(p, args.points, args.runs, args.device) for p in presets]}
     elif args.cmd == "gpu":
         from . import gpu
         result = gpu.run(args.preset, args.points, args.runs)
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         from . import pipeline
         result = pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)
     elif args.cmd == "all":
-        result = run_all(args.quick, args.preset, args.plot)
+        result = run_all(args.quick, args.preset, args.plot, args.server_threads)
     elif args.cmd == "train":
         from . import train_speed
         result = train_speed.run(args.presets.split(","), args.points, args.batch_size, args.steps,
