@@ -118,3 +118,17 @@ def parse_response(resp: pb.ActResponse, rid: str, sent_at: float) -> tuple[np.n
 def backoff_s(attempt: int, base: float, cap: float) -> float:
     """Exponential backoff with jitter: attempt 0 -> ~base, doubling up to cap."""
     return min(cap, base * (2 ** attempt)) * random.uniform(0.5, 1.0)
+
+
+class BlockingSessionCalls:
+    """act() and observe() of the blocking sessions (gRPC and zenoh); each defines _send()."""
+
+    def act(self, points: np.ndarray, agent_pos: np.ndarray, *, noise_seed: int | None = None,
+            timeout_s: float | None = None) -> np.ndarray:
+        """points (N, 3), agent_pos (Ds,) -> actions (executed_steps, Da) float32."""
+        return self._send(points, agent_pos, noise_seed, timeout_s, observe_only=False)
+
+    def observe(self, points: np.ndarray, agent_pos: np.ndarray, *, timeout_s: float | None = None) -> None:
+        """Push a frame into this session's history on the server without inference: the frames of the
+        steps between two act() calls, so that the policy sees consecutive frames as in training."""
+        self._send(points, agent_pos, None, timeout_s, observe_only=True)

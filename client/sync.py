@@ -25,7 +25,7 @@ import numpy as np
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, from_rpc_error
 from flowpolicy.client.info import ModelInfo
 from flowpolicy.client.protocol import (
-    CHANNEL_OPTIONS, RETRY_CODES, Credentials, RequestIds, Timings, backoff_s, build_request,
+    CHANNEL_OPTIONS, RETRY_CODES, BlockingSessionCalls, Credentials, RequestIds, Timings, backoff_s, build_request,
     parse_response, read_pem)
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
@@ -141,7 +141,7 @@ class _Stream:
             self._cv.notify()
 
 
-class PolicySession:
+class PolicySession(BlockingSessionCalls):
     """One episode stream. Not thread-safe: one act() at a time (one robot, one stream)."""
 
     def __init__(self, client: PolicyClient, model: str | None = None):
@@ -157,16 +157,6 @@ class PolicySession:
 
     def reset(self) -> None:
         self._reset = True
-
-    def act(self, points: np.ndarray, agent_pos: np.ndarray, *, noise_seed: int | None = None,
-            timeout_s: float | None = None) -> np.ndarray:
-        """points (N, 3), agent_pos (Ds,) -> actions (executed_steps, Da) float32."""
-        return self._send(points, agent_pos, noise_seed, timeout_s, observe_only=False)
-
-    def observe(self, points: np.ndarray, agent_pos: np.ndarray, *, timeout_s: float | None = None) -> None:
-        """Push a frame into this session's history on the server without inference: the frames of the
-        steps between two act() calls, so that the policy sees consecutive frames as in training."""
-        self._send(points, agent_pos, None, timeout_s, observe_only=True)
 
     def _send(self, points: np.ndarray, agent_pos: np.ndarray, noise_seed: int | None, timeout_s: float | None,
               observe_only: bool) -> np.ndarray:

@@ -26,7 +26,8 @@ from google.protobuf.message import DecodeError
 
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, code_name
 from flowpolicy.client.info import ModelInfo
-from flowpolicy.client.protocol import RETRY_CODES, RequestIds, Timings, backoff_s, build_request, parse_response
+from flowpolicy.client.protocol import (
+    RETRY_CODES, BlockingSessionCalls, RequestIds, Timings, backoff_s, build_request, parse_response)
 from flowpolicy.client.zenoh_keys import (
     CLOSE_PARAM, SCHEME, SESSION_PARAM, act_key, encoding, info_key, parse_target, zenoh_config, zenoh_error_line)
 from flowpolicy.v1 import policy_pb2 as pb
@@ -147,7 +148,7 @@ class ZenohPolicyClient:
         self.close()
 
 
-class ZenohPolicySession:
+class ZenohPolicySession(BlockingSessionCalls):
     """One episode session (its id keys the history on the server). One act() at a time."""
 
     def __init__(self, client: ZenohPolicyClient, model: str):
@@ -166,16 +167,6 @@ class ZenohPolicySession:
 
     def reset(self) -> None:
         self._reset = True
-
-    def act(self, points: np.ndarray, agent_pos: np.ndarray, *, noise_seed: int | None = None,
-            timeout_s: float | None = None) -> np.ndarray:
-        """points (N, 3), agent_pos (Ds,) -> actions (executed_steps, Da) float32."""
-        return self._send(points, agent_pos, noise_seed, timeout_s, observe_only=False)
-
-    def observe(self, points: np.ndarray, agent_pos: np.ndarray, *, timeout_s: float | None = None) -> None:
-        """Push a frame into this session's history on the server without inference: the frames of the
-        steps between two act() calls, so that the policy sees consecutive frames as in training."""
-        self._send(points, agent_pos, None, timeout_s, observe_only=True)
 
     def _send(self, points: np.ndarray, agent_pos: np.ndarray, noise_seed: int | None, timeout_s: float | None,
               observe_only: bool) -> np.ndarray:
