@@ -91,6 +91,7 @@ class ServedModel:
         self.ckpt = ckpt
         self.backend = backend
         self.policy = fold_policy(ckpt.policy) if backend == "folded" else ckpt.policy
+        ckpt.policy = self.policy  # serve one copy of the weights: the unfolded one (~1 GB for paper) is freed
         self.spec = ckpt.spec
         self.name = ckpt.name
         self.device = torch.device(device)
