@@ -67,12 +67,14 @@ def _ships(args) -> dict[Run, Path]:
     return out
 
 
-def status(run: Run, lay: Layout) -> str:
+def status(run: Run, s: Settings, lay: Layout) -> str:
     if lay.result(run).exists():
         return "done"
+    running = " (a process is on it)" if RunLock(lay.ckpt(run)).busy() else ""
     if lay.ckpt(run).exists():
-        return "trained" if read_ckpt_header(lay.ckpt(run))["provenance"].get("steps_done") else "training"
-    return "pending"
+        done = read_ckpt_header(lay.ckpt(run))["provenance"].get("steps_done", 0)
+        return ("trained, not evaluated" if done == s.steps else f"training: step {done}/{s.steps} saved") + running
+    return "pending" + running
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         from . import results_report
         if args.list:
             for r in runs:
-                log(f"{r.label:36s} {status(r, lay)}")
+                log(f"{r.label:36s} {status(r, s, lay)}")
             return 0
         if not args.report_only:
             for r in runs:

@@ -102,9 +102,10 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     missing = [t for t in tasks if not by[(t, "flowpolicy")]]
     if done:
         fp = float(np.mean([np.mean(by[(t, "flowpolicy")]) for t in done]))
-        verdict = "meets" if fp >= 0.9 and not missing else ("is below" if fp < 0.9 else "meets, so far,")
-        lines.append(f"- FlowPolicy's mean success over the finished task(s) ({', '.join(done)}) is {100 * fp:.1f}%: "
-                     f"it {verdict} the 90% goal" + (f"; not run yet: {', '.join(missing)}." if missing else "."))
+        verdict = "below" if fp < 0.9 else "at or above"
+        lines.append(f"- FlowPolicy's mean success over the finished task(s) ({', '.join(done)}) is {100 * fp:.1f}%, "
+                     f"{verdict} the 90% goal" + (f"; the goal is over five tasks and these are not run yet: "
+                                                  f"{', '.join(missing)}." if missing else "."))
     else:
         lines.append("- No FlowPolicy run has finished yet.")
     for t in done:

@@ -1,0 +1,146 @@
+"""`fp-bench results` end to end on tiny settings: collect -> train -> eval -> JSON -> report -> ship.
+
+One real run (tiny preset, 10 steps, 2 short collected demos, 2 evaluation episodes of 100 steps) feeds the
+assertions; success figures are checked against the env's per-episode flags, never asserted as values.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from flowpolicy.bench import results
+from flowpolicy.bench.results_matrix import DECLARED, Run, parse_run
+
+TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
+        "--max-steps", "100", "--eval-every", "5", "--threads", "1"]
+RUN = "door-open/flowpolicy/s0"
+
+
+def _args(root, *extra):
+    return ["--work", str(root / "work"), "--docs", str(root / "docs"), "--report", str(root / "RESULTS.md"),
+            "--ship", f"{RUN}={root / 'ship' / 'door-open.pt'}", *TINY, *extra]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results")
+    assert results.main(_args(root, "--runs", RUN)) == 0
+    return root
+
+
+def test_result_json_matches_the_env_episodes(pipeline):
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    summary = json.loads((pipeline / "work" / "door-open" / "flowpolicy-s0.eval.json").read_text())
+    eps = summary["episodes"]
+    assert [(e["seed"], e["episode"]) for e in eps] == [(0, 0), (1, 0)]
+    for e in eps:                                   # a success flag is backed by a step at which it was seen
+        assert e["success"] == (e["first_success_step"] is not None)
+        assert 1 <= e["length"] <= 100
+    assert rec["successes"] == sum(e["success"] for e in eps)
+    assert rec["success_per_seed"] == {str(s): float(e["success"]) for s, e in zip((0, 1), eps)}
+    assert rec["success_mean"] == pytest.approx(rec["successes"] / 2)
+    assert (rec["task"], rec["method"], rec["preset"], rec["nfe"], rec["steps"], rec["demos"]) == \
+        ("door-open", "flowpolicy", "tiny", 1, 10, 2)
+    assert rec["train_seconds"] > 0 and rec["inference_ms"]["p50"] > 0
+    assert [h["step"] for h in rec["history"]] == [5, 10] and all(h["val_mse"] > 0 for h in rec["history"])
+    assert rec["commands"]["train"].startswith("fp-train --data ") and "--preset tiny" in rec["commands"]["train"]
+
+
+def test_expert_runs_the_same_episodes(pipeline):
+    ex = json.loads((pipeline / "docs" / "door-open__expert.json").read_text())
+    assert ex["episodes"] == 2 and set(ex["success_per_seed"]) == {"0", "1"}
+    for seed in (0, 1):
+        s = json.loads((pipeline / "work" / "door-open" / f"expert-seed{seed}.eval.json").read_text())["door-open"]
+        policy_eps = json.loads((pipeline / "work" / "door-open" / "flowpolicy-s0.eval.json").read_text())["episodes"]
+        assert [e["layout_seed"] for e in s["episodes"]] == [e["layout_seed"] for e in policy_eps if e["seed"] == seed]
+        assert ex["success_per_seed"][str(seed)] == float(s["episodes"][0]["success"])
+
+
+def test_report_lists_rows_pending_runs_and_plot(pipeline):
+    text = (pipeline / "RESULTS.md").read_text()
+    assert "| door-open | FlowPolicy (one-step) | 0 | 1 |" in text
+    assert "| door-open | scripted expert |" in text
+    pending = [r for r in DECLARED if r != parse_run(RUN)]
+    for r in pending:
+        assert f"`fp-bench results --runs {r.label}`" in text
+    assert (pipeline / "results_learning_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_shipped_checkpoint_is_ema_only_with_provenance(pipeline):
+    from flowpolicy.policy.checkpoint import load_checkpoint, read_header
+    header, tensors = read_header(pipeline / "ship" / "door-open.pt")
+    assert tensors and all(k.startswith("ema/") for k in tensors)
+    assert {str(t.dtype) for t in tensors.values() if t.is_floating_point()} == {"torch.float16", "torch.float32"}
+    prov = header["provenance"]
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    assert prov["source_sha256"] == rec["checkpoint"]["sha256"] and prov["run"] == RUN
+    assert prov["commands"]["train"] == rec["commands"]["train"]
+    assert load_checkpoint(pipeline / "ship" / "door-open.pt").task == "door-open"
+
+
+def test_rerun_resumes_without_retraining(pipeline):
+    ckpt = pipeline / "work" / "door-open" / "flowpolicy-s0.pt"
+    ev = pipeline / "work" / "door-open" / "flowpolicy-s0.eval.json"
+    before = (ckpt.stat().st_mtime_ns, ev.stat().st_mtime_ns)
+    (pipeline / "docs" / "door-open__flowpolicy__s0.json").unlink()     # only the record is missing
+    assert results.main(_args(pipeline, "--runs", RUN)) == 0
+    assert (ckpt.stat().st_mtime_ns, ev.stat().st_mtime_ns) == before
+    assert (pipeline / "docs" / "door-open__flowpolicy__s0.json").exists()
+
+
+def test_list_shows_status(pipeline, capsys):
+    assert results.main(_args(pipeline, "--list")) == 0
+    out = capsys.readouterr().out
+    assert f"{RUN:36s} done" in out and "door-open/ddim/s0" in out and "pending" in out
+
+
+def test_checkpoint_from_other_settings_is_refused(pipeline, tmp_path, capsys):
+    os.makedirs(tmp_path / "work" / "door-open")
+    src = pipeline / "work" / "door-open" / "flowpolicy-s0.pt"
+    (tmp_path / "work" / "door-open" / "flowpolicy-s0.pt").write_bytes(src.read_bytes())
+    args = _args(tmp_path, "--runs", RUN)
+    args[args.index("--steps") + 1] = "11"
+    assert results.main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained with other settings" in err[0]
+
+
+def test_parse_run():
+    assert parse_run("hammer/ddim/s2") == Run("hammer", "ddim", 2)
+    assert parse_run("hammer/ddim") == Run("hammer", "ddim", 0)
+    for bad in ("hammer", "hammer/dp3/s0", "hammer/ddim/sx", "a/b/c/d"):
+        with pytest.raises(ValueError):
+            parse_run(bad)
+
+
+def test_report_only_with_no_results(tmp_path):
+    assert results.main(["--work", str(tmp_path / "w"), "--docs", str(tmp_path / "d"),
+                         "--report", str(tmp_path / "R.md"), "--report-only", "--ship", "none"]) == 0
+    text = (tmp_path / "R.md").read_text()
+    assert text.count("`fp-bench results --runs ") == len(DECLARED)
+    assert "| door-open | pending | pending | pending |" in text
+
+
+def test_shipped_run_also_has_the_per_call_figure(pipeline):
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    pc = rec["per_call"]
+    s = json.loads((pipeline / "work" / "door-open" / "flowpolicy-s0.eval-per-call.json").read_text())
+    assert s["history"] == "per-call" and pc["episodes"] == len(s["episodes"]) == 2
+    assert pc["successes"] == sum(e["success"] for e in s["episodes"])
+    assert "--history per-call" in pc["command"] and pc["ckpt"].endswith("ship/door-open.pt")
+
+
+def test_run_lock_is_exclusive_and_taken_over_when_stale(tmp_path):
+    from flowpolicy.bench.results_stages import RunLock
+    ckpt = tmp_path / "flowpolicy-s0.pt"
+    a, b = RunLock(ckpt), RunLock(ckpt)
+    assert a.acquire() and not b.acquire() and b.busy()
+    a.release()
+    assert not b.busy() and b.acquire()
+    b.release()
+    (tmp_path / "flowpolicy-s0.pt.lock").write_text(str(2**22 + 1))     # above Linux's largest pid_max: no such process
+    assert a.acquire()
+    a.release()
+    assert list(tmp_path.iterdir()) == []
