@@ -163,6 +163,16 @@ async def throughput(addr: str, streams: int, duration_s: float, n_points: int, 
     return out
 
 
+def floor_messages(obs) -> tuple[pb.ActRequest, pb.ActResponse]:
+    """A real Act request for `obs` and a response of the served size: the bare ping-pong servers echo
+    payloads of exactly these sizes, so the transport floor is measured on the same bytes."""
+    req = build_request("0123456789ab-1", "bench", *obs, reset=False, timeout_s=30, noise_seed=None)
+    resp = pb.ActResponse(request_id="0123456789ab-1", status=pb.Status(code=0), model="bench",
+                          model_version="0123456789ab", actions=pb.Tensor(shape=[3, 4], dtype=1, data=b"\0" * 48),
+                          timings=pb.Timings(queue_wait_ms=0.1, compute_ms=1.0, server_ms=1.2, batch_size=1))
+    return req, resp
+
+
 def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: float, streams: list[int],
         rounds: int = 3) -> dict:
     """All servers run at once; the measurements are interleaved in `rounds` so that load from
@@ -172,10 +182,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
         rng = np.random.default_rng(0)
         obs = [observation(rng, n_points) for _ in range(64)]
-        req = build_request("0123456789ab-1", "bench", *obs[0], reset=False, timeout_s=30, noise_seed=None)
-        resp = pb.ActResponse(request_id="0123456789ab-1", status=pb.Status(code=0), model="bench",
-                              model_version="0123456789ab", actions=pb.Tensor(shape=[3, 4], dtype=1, data=b"\0" * 48),
-                              timings=pb.Timings(queue_wait_ms=0.1, compute_ms=1.0, server_ms=1.2, batch_size=1))
+        req, resp = floor_messages(obs[0])
         payload = req.SerializeToString()
         pp = stack.enter_context(process([sys.executable, "-m", "flowpolicy.server.pingpong", "--reply-bytes",
                                           str(resp.ByteSize()), "--ready-file", str(tmp / "pp.json")], tmp / "pp.json"))

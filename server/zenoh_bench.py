@@ -25,12 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from flowpolicy.client import PolicyClient
-from flowpolicy.client.protocol import build_request
 from flowpolicy.client.zenoh_client import ZenohPolicyClient
 from flowpolicy.client.zenoh_keys import zenoh_config
 from flowpolicy.server import pingpong
-from flowpolicy.server.bench import make_checkpoint, observation, process, summarize
-from flowpolicy.v1 import policy_pb2 as pb
+from flowpolicy.server.bench import floor_messages, make_checkpoint, observation, process, summarize
 
 PINGPONG_KEY = "flowpolicy-bench/pingpong"
 
@@ -89,10 +87,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, rounds: int = 
         ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
         rng = np.random.default_rng(0)
         obs = [observation(rng, n_points) for _ in range(64)]
-        req = build_request("0123456789ab-1", "bench", *obs[0], reset=False, timeout_s=30, noise_seed=None)
-        resp = pb.ActResponse(request_id="0123456789ab-1", status=pb.Status(code=0), model="bench",
-                              model_version="0123456789ab", actions=pb.Tensor(shape=[3, 4], dtype=1, data=b"\0" * 48),
-                              timings=pb.Timings(queue_wait_ms=0.1, compute_ms=1.0, server_ms=1.2, batch_size=1))
+        req, resp = floor_messages(obs[0])
         payload = req.SerializeToString()
         py = [sys.executable, "-m"]
         z_endpoint, pp_endpoint = free_endpoint(), free_endpoint()
