@@ -50,7 +50,11 @@ class FoldedConv1d(nn.Module):
             cols = x.reshape(b, 1, ci * length)
         else:
             xp = F.pad(x, self.pad) if any(self.pad) else x
-            cols = xp.unfold(2, self.k, self.stride).permute(0, 2, 1, 3).reshape(b, self.out_len, ci * self.k)
+            # Window m of output j is xp[..., j * stride + m]: strided slices, stacked (B, Ci, Lo, k'). Same
+            # values as Tensor.unfold, but exportable to ONNX (unfold of a padded tensor is not).
+            span = (self.out_len - 1) * self.stride + 1
+            cols = torch.stack([xp[:, :, m : m + span : self.stride] for m in range(self.k)], dim=-1)
+            cols = cols.permute(0, 2, 1, 3).reshape(b, self.out_len, ci * self.k)
         return torch.addmm(self.bias, cols.reshape(-1, cols.shape[-1]), self.weight).reshape(b, self.out_len, -1).transpose(1, 2)
 
 

@@ -53,8 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
     p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    p.add_argument("--backend", default="folded", choices=["folded", "eager"],
-                   help="folded: convolutions reduced to their live taps for the horizon (exact, faster); eager: as trained")
+    p.add_argument("--backend", default="auto", choices=["auto", "onnx", "folded", "eager"],
+                   help="auto (default): onnx on the CPU, folded on a GPU; onnx: the folded policy in ONNX Runtime "
+                   "(CPU); folded: convolutions reduced to their live taps for the horizon (exact, faster); "
+                   "eager: as trained")
     p.add_argument("--threads", type=_positive_int, help="torch intra-op threads for CPU inference "
                    "(default: torch's choice, one per core)")
     p.add_argument("--max-batch-size", type=_positive_int, default=32)
@@ -90,7 +92,7 @@ def parse_ckpt_arg(arg: str) -> tuple[Path, str]:
     return p, p.stem
 
 
-def load_models(ckpts: list[str], device: str, max_batch_size: int, backend: str = "folded") -> dict:
+def load_models(ckpts: list[str], device: str, max_batch_size: int, backend: str = "auto") -> dict:
     """Load, validate and warm every checkpoint; UsageError (one line) on the first bad one."""
     from flowpolicy.policy.checkpoint import CheckpointError
     from flowpolicy.server.models import ServedModel, resolve_device
@@ -119,9 +121,9 @@ def load_models(ckpts: list[str], device: str, max_batch_size: int, backend: str
         except (ValueError, RuntimeError) as e:
             raise UsageError(f"--ckpt {arg}: cannot run this checkpoint on {device}: {str(e).splitlines()[0]}") from None
         d = model.description
-        log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, warm-up %.2fs",
+        log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s, warm-up %.2fs",
                  name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
-                 d.version, warm_s)
+                 d.version, model.backend, warm_s)
         models[name] = model
     return models
 

@@ -1,9 +1,9 @@
 """A served model: a loaded checkpoint, its batch forward pass and its public description.
 
 `ServedModel.run_batch(payloads)` is what the model's batcher calls on its worker thread: it
-stacks the payloads into preallocated (max_batch_size, ...) buffers, runs one
-`Policy.predict_action` under `torch.inference_mode()` and returns one (executed_steps, Da)
-float32 array per payload.
+stacks the payloads into preallocated (max_batch_size, ...) buffers, runs one forward pass of the
+chosen backend (an ONNX Runtime session, or `Policy.predict_action` under `torch.inference_mode()`)
+and returns one (executed_steps, Da) float32 array per payload.
 """
 
 from __future__ import annotations
@@ -21,11 +21,14 @@ import torch
 
 from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
 from flowpolicy.policy.fold import fold_policy
+from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy
 
-# Inference backends: "folded" (default) runs the U-Net with every convolution reduced to the taps that can
-# touch real input at the checkpoint's horizon (exact; 3-6x faster on CPU for the paper-size net);
-# "eager" runs the network as trained.
-BACKENDS = ("folded", "eager")
+# Inference backends. "folded": the U-Net with every convolution reduced to the taps that can touch real
+# input at the checkpoint's horizon (exact; 2.5-9x faster than eager on CPU for the paper-size net);
+# "onnx": the folded policy exported to ONNX Runtime (CPU only; another 1.2x on CPU, a few seconds of export
+# at load); "eager": the network as trained; "auto" (the default): onnx on the CPU when onnxruntime is
+# installed and the export checks out, folded otherwise (and on a GPU).
+BACKENDS = ("auto", "onnx", "folded", "eager")
 
 log = logging.getLogger(__name__)
 
@@ -85,13 +88,26 @@ def resolve_device(device: str) -> str:
 
 class ServedModel:
     def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0,
-                 backend: str = "folded"):
+                 backend: str = "auto"):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.ckpt = ckpt
-        self.backend = backend
-        self.policy = fold_policy(ckpt.policy) if backend == "folded" else ckpt.policy
-        ckpt.policy = self.policy  # serve one copy of the weights: the unfolded one (~1 GB for paper) is freed
+        self.policy = fold_policy(ckpt.policy) if backend != "eager" else ckpt.policy
+        self.onnx: OnnxPolicy | None = None
+        if backend in ("auto", "onnx") and torch.device(device).type == "cpu":
+            try:
+                self.onnx = OnnxPolicy.build(self.policy)
+            except OnnxExportError as e:
+                if backend == "onnx":
+                    raise ValueError(f"backend onnx: {e}") from None
+                log.warning("model %s: serving the folded torch network (%s)", ckpt.name, e)
+        elif backend == "onnx":
+            raise ValueError(f"backend onnx runs on the CPU only, not on {device}; use folded")
+        self.backend = "onnx" if self.onnx else ("eager" if backend == "eager" else "folded")
+        # Serve one copy of the weights: the unfolded network (~1 GB for paper) is freed, and with onnx the
+        # torch copy too (the session holds its own).
+        self.policy = None if self.onnx else self.policy
+        ckpt.policy = self.policy
         self.spec = ckpt.spec
         self.name = ckpt.name
         self.device = torch.device(device)
@@ -113,7 +129,7 @@ class ServedModel:
 
     @classmethod
     def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int,
-             backend: str = "folded") -> "ServedModel":
+             backend: str = "auto") -> "ServedModel":
         """Load and validate a checkpoint (CheckpointError: one clear line)."""
         ckpt = load_checkpoint(path, device=device, name=name or Path(path).stem)
         return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size, backend=backend)
@@ -129,6 +145,9 @@ class ServedModel:
                 self._noise[i].normal_(generator=self._rng)
             else:
                 self._noise[i].copy_(noise_for_seed(p.noise_seed, s.horizon, s.action_dim))
+        if self.onnx is not None:  # numpy views of the buffers go straight to the session (no copy)
+            out = self.onnx.run(self._points[:b].numpy(), self._agent[:b].numpy(), self._noise[:b].numpy())
+            return [out[i] for i in range(b)]
         dev = self.device
         nb = dev.type == "cuda"
         with torch.inference_mode():

@@ -18,3 +18,10 @@ torch.set_num_threads(1)
 def tiny_checkpoint(tmp_path_factory) -> str:
     """A tiny random-weight FlowPolicy checkpoint: 64 points, state 9, action 4, task door-open."""
     return str(make_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "door-open.pt"))
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(tiny_checkpoint):
+    """The tiny checkpoint's torch policy as trained: the in-process reference served actions must equal."""
+    from flowpolicy.policy.checkpoint import load_checkpoint
+    return load_checkpoint(tiny_checkpoint).policy.eval()

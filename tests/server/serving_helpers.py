@@ -26,9 +26,8 @@ def load_model(path, name: str | None = None, max_batch_size: int = 32) -> Serve
 class GatedModel(ServedModel):
     """A real tiny model whose forward passes wait for `gate` (to hold requests in flight)."""
 
-    def __init__(self, base: ServedModel):
-        super().__init__(base.ckpt, version=base.description.version, device="cpu",
-                         max_batch_size=base.max_batch_size)
+    def __init__(self, base: ServedModel):  # noqa: super().__init__ would load the weights a second time
+        self.__dict__.update(base.__dict__)
         self.gate = threading.Event()
         self.entered = threading.Event()
 

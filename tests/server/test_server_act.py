@@ -53,11 +53,11 @@ def test_list_models_and_model_info(server, tiny_model):
     assert info.version == tiny_model.description.version and len(info.version) == 12
 
 
-def test_grpc_results_equal_the_in_process_policy(server, tiny_model):
+def test_grpc_results_equal_the_in_process_policy(server, tiny_policy):
     """Same observation history and noise seed -> the same actions over gRPC as in-process."""
     rng = np.random.default_rng(3)
     steps = [random_obs(rng) for _ in range(6)]
-    policy = tiny_model.policy
+    policy = tiny_policy
     spec = policy.spec
     hist = ObservationHistory(spec.n_obs_steps)
     with PolicyClient(server.address) as c:

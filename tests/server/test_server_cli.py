@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
-from tests.server.serving_helpers import fp_serve, health_status, scrape, wait_ready_file
+from tests.server.serving_helpers import fp_serve, health_status, metric_value, scrape, wait_ready_file, wait_until
 from tests.server.test_server_act import act_request
 
 
@@ -58,10 +58,13 @@ def test_serves_then_drains_on_sigterm_and_exits_0(tmp_path, tiny_checkpoint):
         assert "flowpolicy_model_info" in scrape(info["metrics_port"])
         rng = np.random.default_rng(0)
         reqs = [act_request(f"r{i}", rng.uniform(-1, 1, (64, 3)), rng.uniform(0, 1, 9), model="door")
-                for i in range(200)]
+                for i in range(2000)]
         with grpc.insecure_channel(addr) as ch:
             call = pb_grpc.PolicyServiceStub(ch).Act(iter(reqs), timeout=60)
-            first = next(call)                # requests are in flight behind this one
+            first = next(call)
+            # SIGTERM once requests are queued behind this one (a tiny model answers fast: look, don't guess)
+            wait_until(lambda: (metric_value(scrape(info["metrics_port"]), "flowpolicy_queue_depth", model="door")
+                                or 0) >= 4, what="queued requests")
             p.send_signal(signal.SIGTERM)
             rest, status = [], None
             try:
