@@ -43,6 +43,14 @@ def build_parser() -> argparse.ArgumentParser:
     gpu.add_argument("--runs", type=int, default=100)
     gpu.add_argument("--json")
 
+    be = sub.add_parser("backends", help="CPU inference backends: eager / folded / onnx / torch.compile")
+    be.add_argument("--preset", default="paper")
+    be.add_argument("--points", type=int, default=512)
+    be.add_argument("--batches", default="1,32")
+    be.add_argument("--runs", type=int, default=20)
+    be.add_argument("--no-compile", action="store_true", help="skip torch.compile (needs a C++ compiler, ~1 min)")
+    be.add_argument("--json")
+
     sv = sub.add_parser("serve", help="Act over gRPC vs in-process vs a bare gRPC ping-pong")
     sv.add_argument("--preset", default="paper")
     sv.add_argument("--points", type=int, default=512)
@@ -87,12 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2) -> dict:
-    from . import nfe, pipeline, serve, train_speed
+    from . import backends, nfe, pipeline, serve, train_speed
     preset = preset or ("cpu-small" if quick else "paper")
     q = quick
     return {
         "quick": q, "preset": preset,
         "nfe": nfe.run(preset, 512, 5 if q else 30),
+        "backends": backends.run(preset, 512, (1, 32), 5 if q else 20, compile=False),
         "serve": serve.serve(preset, 512, threads, 60 if q else 300, 2 if q else 3),
         "throughput": serve.throughput(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
                                        1 if q else 2, plot),
@@ -123,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "gpu":
         from . import gpu
         result = gpu.run(args.preset, args.points, args.runs)
+    elif args.cmd == "backends":
+        from . import backends
+        result = backends.run(args.preset, args.points, tuple(int(x) for x in args.batches.split(",")), args.runs,
+                              compile=not args.no_compile)
     elif args.cmd == "serve":
         from . import serve
         result = serve.serve(args.preset, args.points, args.server_threads, args.requests)

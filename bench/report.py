@@ -30,10 +30,22 @@ def render(r: dict, command: str) -> str:
         f"({_f(n['speedup_vs_plain_b1'], 2)}x vs plain, max action diff {n['max_abs_diff']:.1e}) |",
         f"| batch 32, plain -> folded | {_f(t['plain_b32_ms'])} -> {_f(t['optimized_b32_ms'])} ms "
         f"({_f(t['speedup_vs_plain_b32'], 2)}x) |",
+    ]
+    be = r.get("backends")
+    if be:  # older JSONs have no backend comparison
+        b1, b32 = be["batches"]["1"], be["batches"]["32"]
+        lines.append(f"| served default (onnx: folded policy in ONNX Runtime), batch 1 / 32 | {_f(b1['onnx']['ms'])} / "
+                     f"{_f(b32['onnx']['ms'])} ms ({_f(b1['onnx']['speedup_vs_eager'], 2)}x / "
+                     f"{_f(b32['onnx']['speedup_vs_eager'], 2)}x vs plain; folded torch in the same run "
+                     f"{_f(b1['folded']['ms'])} / {_f(b32['folded']['ms'])} ms) |")
+    lines += [
         f"| Act over gRPC, one stream (p50 / p99) | {_f(s['grpc_p50_ms'], 2)} / {_f(s['grpc_p99_ms'], 2)} ms |",
         f"| same call in-process (p50) | {_f(s['inproc_p50_ms'], 2)} ms |",
         f"| bare gRPC ping-pong, same payload (p50) | {_f(s['floor_p50_ms'], 3)} ms |",
         f"| serving overhead / transport floor | {_f(s['overhead_ratio'], 2)} |",
+        *([f"| where the gRPC call's time goes (p50 ms) | " + ", ".join(
+            f"{k.replace('_', ' ')} {v:.3f}" for k, v in s["breakdown_p50_ms"].items()) + " |"]
+          if "breakdown_p50_ms" in s else []),
         f"| batching gain at {t['reference_streams']} streams (on / off) | {_f(t['batching_gain'], 2)}x |",
         f"| served / bare forward at {t['reference_streams']} streams | {_f(t['efficiency'], 2)} |",
         f"| observation step at 128x128 / 84x84 (step + render + cloud + crop + FPS) | "

@@ -29,6 +29,7 @@ def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests
         "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],
         "floor_p50_ms": floor["p50_ms"], "floor_p99_ms": floor["p99_ms"],
         "overhead_ratio": (grpc["p50_ms"] - inproc["p50_ms"]) / floor["p50_ms"],
+        "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
         "latency": lat, "load_average": r["load_average"],
     }
 

@@ -56,13 +56,13 @@ class InProcess:
     """The same call the server makes for one request (history push + ServedModel.run_batch of
     one), in this process."""
 
-    def __init__(self, ckpt: Path, threads: int):
+    def __init__(self, ckpt: Path, threads: int, backend: str = "auto"):
         import torch
         from flowpolicy.policy.history import ObservationHistory
         from flowpolicy.server.models import Payload, ServedModel
         torch.set_num_threads(threads)
         self.Payload = Payload
-        self.model = ServedModel.load(ckpt, name="bench", device="cpu", max_batch_size=1)
+        self.model = ServedModel.load(ckpt, name="bench", device="cpu", max_batch_size=1, backend=backend)
         self.model.warm_up()
         spec = self.model.spec
         self.hist = ObservationHistory(spec.n_obs_steps)
@@ -105,19 +105,28 @@ def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float
                 p.kill()
 
 
-def fp_serve(ckpt: Path, ready: Path, threads: int, max_batch: int, max_delay_ms: float):
-    cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0",
+def fp_serve(ckpt: Path, ready: Path, threads: int, max_batch: int, max_delay_ms: float, backend: str = "auto"):
+    cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0", "--backend", backend,
            "--metrics-port", "-1", "--max-batch-size", str(max_batch), "--max-delay-ms", str(max_delay_ms), "--threads", str(threads),
            "--ready-file", str(ready), "--log-level", "WARNING"]
     return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)})
 
 
-def act_latency_sync(session, obs, n: int) -> list[float]:
+def act_latency_sync(session, obs, n: int, parts: dict[str, list[float]] | None = None) -> list[float]:
+    """n closed-loop Act calls; seconds each. With `parts`, also where each call's time went (ms): the
+    server's own Timings (queue wait, compute, server total) and what lies outside the server."""
     times = []
     for i in range(n):
         t0 = time.perf_counter()
         session.act(*obs[i % len(obs)])
-        times.append(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        if parts is not None:
+            t = session.last_timings
+            for key, v in (("queue_wait", t.queue_wait_ms), ("compute", t.compute_ms),
+                           ("server_other", t.server_ms - t.compute_ms - t.queue_wait_ms),
+                           ("outside_server", dt * 1e3 - t.server_ms)):
+                parts.setdefault(key, []).append(v)
     return times
 
 
@@ -174,7 +183,7 @@ def floor_messages(obs) -> tuple[pb.ActRequest, pb.ActResponse]:
 
 
 def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: float, streams: list[int],
-        rounds: int = 3) -> dict:
+        rounds: int = 3, backend: str = "auto") -> dict:
     """All servers run at once; the measurements are interleaved in `rounds` so that load from
     other processes on a shared machine hits every variant alike (medians over rounds)."""
     with tempfile.TemporaryDirectory(prefix="fp-bench-serving-") as tmp, ExitStack() as stack:
@@ -187,20 +196,21 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         pp = stack.enter_context(process([sys.executable, "-m", "flowpolicy.server.pingpong", "--reply-bytes",
                                           str(resp.ByteSize()), "--ready-file", str(tmp / "pp.json")], tmp / "pp.json"))
         modes = {"batching_on": (32, 2.0), "batching_off": (1, 0.0)}
-        addrs = {m: f"127.0.0.1:{stack.enter_context(fp_serve(ckpt, tmp / f'{m}.json', threads, b, d))['port']}"
+        addrs = {m: f"127.0.0.1:{stack.enter_context(fp_serve(ckpt, tmp / f'{m}.json', threads, b, d, backend))['port']}"
                  for m, (b, d) in modes.items()}
         pp_addr = f"127.0.0.1:{pp['port']}"
-        local = InProcess(ckpt, threads)
+        local = InProcess(ckpt, threads, backend)
         client = stack.enter_context(PolicyClient(addrs["batching_on"], timeout_s=30))
         session = client.session()
         act_latency_sync(session, obs, 10)
         pingpong.sync_round_trips(pp_addr, payload, 20)
         per_round = max(1, n_latency // rounds)
+        parts: dict[str, list[float]] = {}
         samples: dict[str, list[float]] = {k: [] for k in
                                            ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio")}
         for _ in range(rounds):
             samples["in_process"] += local.round_trips(per_round)
-            samples["grpc_act_sync"] += act_latency_sync(session, obs, per_round)
+            samples["grpc_act_sync"] += act_latency_sync(session, obs, per_round, parts)
             samples["grpc_act_aio"] += asyncio.run(act_latency_aio(addrs["batching_on"], obs, per_round))
             samples["pingpong_sync"] += pingpong.sync_round_trips(pp_addr, payload, per_round)
             samples["pingpong_aio"] += asyncio.run(pingpong.aio_round_trips(pp_addr, payload, per_round))
@@ -211,10 +221,13 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
                 for m in modes:
                     tput[m][n].append(asyncio.run(throughput(addrs[m], n, duration_s / rounds, n_points, warm_s=0.3)))
         return {
-            "preset": preset, "n_points": n_points, "torch_threads": threads, "cpu_count": os.cpu_count(),
+            "preset": preset, "backend": backend, "n_points": n_points, "torch_threads": threads, "cpu_count": os.cpu_count(),
             "load_average": os.getloadavg(), "rounds": rounds,
             "request_bytes": req.ByteSize(), "response_bytes": resp.ByteSize(),
             "latency": {k: summarize(v) for k, v in samples.items()},
+            # Where one gRPC Act call's time goes (medians, ms): the in-process call is ~compute plus the
+            # history push; everything else is what serving adds.
+            "breakdown_p50_ms": {k: float(np.median(v)) for k, v in parts.items()},
             "throughput": {m: [_median_row(rows) for rows in by_n.values()] for m, by_n in tput.items()},
         }
 
@@ -231,6 +244,8 @@ def print_report(r: dict) -> None:
     print(f"{'latency (one stream)':<28}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}")
     for name, s in r["latency"].items():
         print(f"  {name:<26}{s['p50_ms']:>9.3f}{s['p90_ms']:>9.3f}{s['p99_ms']:>9.3f}")
+    print("  where a gRPC Act call's time goes (p50 ms): " + ", ".join(
+        f"{k} {v:.3f}" for k, v in r["breakdown_p50_ms"].items()))
     print(f"{'throughput':<28}{'streams':>8}{'req/s':>9}{'batch':>7}{'p50 ms':>9}{'p99 ms':>9}")
     for mode, rows in r["throughput"].items():
         for t in rows:
@@ -247,10 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=3.0, help="seconds measured per throughput point")
     p.add_argument("--streams", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (medians reported)")
+    p.add_argument("--backend", default="auto", choices=["auto", "onnx", "folded", "eager"])
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     r = run(args.preset, args.n_points, args.torch_threads, args.latency_requests, args.duration, args.streams,
-            args.rounds)
+            args.rounds, args.backend)
     print_report(r)
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2))

@@ -19,6 +19,20 @@ def test_nfe_writes_its_figures(tmp_path):
     assert r["max_abs_diff"] < 1e-5
 
 
+def test_backends_compares_every_cpu_backend(tmp_path):
+    out = tmp_path / "be.json"
+    assert cli.main(["backends", "--preset", "tiny", "--points", "32", "--batches", "1,4", "--runs", "3",
+                     "--no-compile", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["batches"]) == {"1", "4"}
+    for row in r["batches"].values():
+        assert set(row) == {"eager", "folded", "onnx"}
+        assert row["eager"]["speedup_vs_eager"] == 1.0 and row["eager"]["max_abs_diff"] == 0.0
+        assert all(v["ms"] > 0 and v["max_abs_diff"] < 1e-5 for v in row.values())
+    assert r["startup_s"]["onnx"] >= r["startup_s"]["folded"] > 0
+    assert r["fastest_b1"] in {"eager", "folded", "onnx"}
+
+
 def test_train_speed_runs_the_training_loop(tmp_path):
     out = tmp_path / "train.json"
     assert cli.main(["train", "--presets", "tiny", "--points", "32", "--batch-size", "8", "--steps", "3",
@@ -46,6 +60,9 @@ def test_all_quick_writes_every_figure(tmp_path):
     for key in ("inproc_p50_ms", "grpc_p50_ms", "grpc_p99_ms", "floor_p50_ms", "overhead_ratio"):
         assert serve[key] == serve[key] and serve[key] is not None  # present and not NaN
     assert serve["grpc_p50_ms"] > serve["floor_p50_ms"] > 0  # a real call costs more than the bare transport
+    assert serve["backend"] == "auto" and serve["breakdown_p50_ms"]["compute"] > 0
+    assert set(serve["breakdown_p50_ms"]) == {"queue_wait", "compute", "server_other", "outside_server"}
+    assert set(r["backends"]["batches"]["32"]) == {"eager", "folded", "onnx"}  # all runs without torch.compile
     tp = r["throughput"]
     assert [p["streams"] for p in tp["points"]] == [1, 8, 32]
     assert tp["points"][-1]["mean_batch_size"] > 1  # 32 streams really get batched
