@@ -16,9 +16,6 @@ WORKERS="${WORKERS:-1}"
 OUT="${OUT:-out/demo}"
 PY="${PYTHON:-python3}"
 export GRPC_VERBOSITY="${GRPC_VERBOSITY:-ERROR}"   # no gRPC info lines in the demo output
-# sim_worker starts ffmpeg (the video) while its gRPC channel is open; gRPC's fork handlers then broke the
-# ffmpeg pipe in some runs here. The demo forks nothing that uses gRPC, so it turns them off.
-export GRPC_ENABLE_FORK_SUPPORT="${GRPC_ENABLE_FORK_SUPPORT:-0}"
 command -v "$PY" >/dev/null || PY=python
 
 say() { printf '\n== %s\n' "$*"; }

@@ -19,7 +19,12 @@ import sys
 import tempfile
 import time
 
-from flowpolicy.sim_worker.cli_common import add_obs_args, fail, obs_overrides, user_errors
+# A worker starts ffmpeg (the --record video) while its gRPC channel is open; with gRPC's fork handlers on,
+# the ffmpeg pipe broke in some runs. A worker forks nothing that uses gRPC, so they are turned off before
+# grpc is first imported (a user's own setting wins).
+os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "0")
+
+from flowpolicy.sim_worker.cli_common import add_obs_args, fail, obs_overrides, user_errors  # noqa: E402
 
 PROG = "sim_worker"
 
