@@ -63,6 +63,12 @@ def plot(results: dict[Run, dict], path: Path) -> bool:
     return True
 
 
+def _final_mse(rec: dict) -> str:
+    """The last held-out action MSE of a run's learning curve ('-' when it has none)."""
+    vals = [h["val_mse"] for h in rec.get("history", []) if "val_mse" in h]
+    return f"{vals[-1]:.4f}" if vals else "-"
+
+
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert."""
     import numpy as np
@@ -158,16 +164,18 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
     out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
-            "inference ms (p50) | training time | steps |", "|---|---|---|---|---|---|---|---|---|"]
+            "inference ms (p50) | training time | steps | held-out action MSE (last) |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (tasks.index(r.task) if r.task in tasks else 99, r.method, r.seed)):
         rec = results[r]
         out.append(f"| {r.task} | {METHOD_NAMES[r.method]} | {r.seed} | {rec['nfe']} | "
                    f"{_pct(rec['success_mean'], rec['success_std'])} ({rec['successes']}/{rec['episodes']}) | "
-                   f"{_seeds(rec)} | {rec['inference_ms']['p50']:.1f} | {rec['train_seconds'] / 60:.1f} min | {rec['steps']} |")
+                   f"{_seeds(rec)} | {rec['inference_ms']['p50']:.1f} | {rec['train_seconds'] / 60:.1f} min | {rec['steps']} | "
+                   f"{_final_mse(rec)} |")
     for task in tasks:
         if task in experts:
             ex = experts[task]
-            out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - |")
+            out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - | - |")
     # notes describe the declared matrix's runs: not a run made with other settings (e.g. a test's)
     notes = [f"- `{r.label}`: {NOTES[r]}." for r in results if r in NOTES and results[r]["settings"] == Settings().to_dict()]
     if notes:
