@@ -10,6 +10,7 @@ import pytest
 
 from flowpolicy.server.batcher import DynamicBatcher
 from flowpolicy.server.errors import DeadlineExceeded, InternalError, ResourceExhausted, Unavailable
+from tests.server.serving_helpers import wait_until
 
 
 class GatedDoubler:
@@ -164,7 +165,7 @@ def test_stop_drains_queued_requests_then_refuses(make):
 
 
 def test_concurrent_producers_every_result_reaches_its_caller(make):
-    model = GatedDoubler()
+    model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=16, max_delay_s=0.002)
     results: dict[int, int] = {}
 
@@ -176,6 +177,11 @@ def test_concurrent_producers_every_result_reaches_its_caller(make):
     threads = [threading.Thread(target=producer, args=(k,)) for k in range(8)]
     for t in threads:
         t.start()
+    # Hold the first batch until every other producer is queued behind it: a batch then holds several
+    # requests whatever the machine's timing.
+    assert model.entered.wait(10)
+    wait_until(lambda: len(model.batches[0]) + b.depth == 8, what="every producer queued")
+    model.gate.set()
     for t in threads:
         t.join(30)
     assert len(results) == 400 and all(v == 2 * k for k, v in results.items())
