@@ -87,6 +87,10 @@ NOTES: dict[Run, str] = {
     Run("door-open", "ddim", 0): (
         "started with a 3000-step budget, stopped after its step-500 checkpoint and resumed with --steps 1500 "
         "(steps 1-500 are the same either way: the 500 warm-up steps and the batches do not depend on the total)"),
+    Run("assembly", "flowpolicy", 0): (
+        "one evaluation episode recorded afterwards (`fp-eval --ckpt runs/results/assembly/flowpolicy-s0.pt --task "
+        "assembly --episodes 1 --seeds 0 --full-episodes --record assembly.mp4`) shows the failure: the policy "
+        "reaches, grasps and lifts the ring, then carries it past the peg instead of down onto it"),
 }
 
 
