@@ -1,11 +1,13 @@
 """fp-bench nfe: batch-1 latency of one-step FlowPolicy vs the DDIM-10 baseline on the same network and
-inputs (encoder and normalization included), and of the plain vs the folded (optimised) network."""
+inputs (encoder and normalization included), and of the plain network vs the optimised one that fp-serve
+serves by default (on the CPU: the folded network in ONNX Runtime; the folded torch network beside it)."""
 from __future__ import annotations
 
 import torch
 
 from flowpolicy.policy.config import make_config
 from flowpolicy.policy.fold import fold_policy
+from flowpolicy.policy.onnx_backend import OnnxPolicy
 from flowpolicy.policy.policy import Policy
 
 from .timing import interleaved, median_ms, percentiles_ms
@@ -44,11 +46,18 @@ def run(preset: str = "paper", n_points: int = 512, runs: int = 30, device: str 
             return out
         return f
 
-    fns = {"flowpolicy": call(pol["flowpolicy"]), "optimized": call(folded), "ddim10": call(pol["ddim10"]),
-           "ddim10_optimized": call(folded_ddim)}
+    fns = {"flowpolicy": call(pol["flowpolicy"]), "folded": call(folded), "ddim10": call(pol["ddim10"]),
+           "ddim10_folded": call(folded_ddim)}
+    if device == "cpu":  # "optimized" is what fp-serve serves by default: the folded net in ONNX Runtime on CPU
+        onnx = OnnxPolicy.build(folded)
+        fns["optimized"] = lambda: torch.from_numpy(onnx.run(points.numpy(), agent_pos.numpy(), noise.numpy()))
+    else:
+        fns["optimized"] = fns["folded"]
     times = interleaved(fns, runs)
     with torch.inference_mode():
-        diff = (fns["flowpolicy"]() - fns["optimized"]()).abs().max().item()
+        ref = fns["flowpolicy"]()
+        diff = (ref - fns["optimized"]()).abs().max().item()
+        folded_diff = (ref - fns["folded"]()).abs().max().item()
     flow_ms, ddim_ms, opt_ms = (median_ms(times[k]) for k in ("flowpolicy", "ddim10", "optimized"))
     return {
         "preset": preset, "device": device, "batch": 1, "n_points": n_points, "runs": runs,
@@ -56,8 +65,10 @@ def run(preset: str = "paper", n_points: int = 512, runs: int = 30, device: str 
         "params_m": round(sum(p.numel() for p in pol["flowpolicy"].parameters()) / 1e6, 2),
         "flowpolicy_ms": flow_ms, "ddim10_ms": ddim_ms, "speedup": ddim_ms / flow_ms,
         "plain_ms": flow_ms, "optimized_ms": opt_ms, "speedup_vs_plain_b1": flow_ms / opt_ms,
-        "ddim10_optimized_ms": median_ms(times["ddim10_optimized"]),
-        "speedup_optimized": median_ms(times["ddim10_optimized"]) / opt_ms,
+        "optimized_backend": "onnx" if device == "cpu" else "folded",
+        "folded_ms": median_ms(times["folded"]), "speedup_folded_vs_plain_b1": flow_ms / median_ms(times["folded"]),
+        "folded_max_abs_diff": folded_diff,
+        "ddim10_folded_ms": median_ms(times["ddim10_folded"]),
         "max_abs_diff": diff,
         "latency_ms": {k: percentiles_ms(v) for k, v in times.items()},
     }

@@ -26,18 +26,20 @@ def render(r: dict, command: str) -> str:
         "|---|---|",
         f"| one-step FlowPolicy, batch 1 (plain eager) | {_f(n['flowpolicy_ms'])} ms |",
         f"| DDIM-10 baseline, batch 1 (plain eager) | {_f(n['ddim10_ms'])} ms ({_f(n['speedup'])}x slower) |",
-        f"| one-step FlowPolicy, batch 1, folded network | {_f(n['optimized_ms'])} ms "
+        f"| one-step FlowPolicy, batch 1, as served (folded network in ONNX Runtime) | {_f(n['optimized_ms'])} ms "
         f"({_f(n['speedup_vs_plain_b1'], 2)}x vs plain, max action diff {n['max_abs_diff']:.1e}) |",
-        f"| batch 32, plain -> folded | {_f(t['plain_b32_ms'])} -> {_f(t['optimized_b32_ms'])} ms "
-        f"({_f(t['speedup_vs_plain_b32'], 2)}x) |",
+        *([f"| one-step FlowPolicy, batch 1, folded torch network | {_f(n['folded_ms'])} ms "
+           f"({_f(n['speedup_folded_vs_plain_b1'], 2)}x vs plain) |"] if "folded_ms" in n else []),
+        f"| batch 32, plain -> as served | {_f(t['plain_b32_ms'])} -> {_f(t['optimized_b32_ms'])} ms "
+        f"({_f(t['speedup_vs_plain_b32'], 2)}x" + (f"; folded torch {_f(t['folded_b32_ms'])} ms" if "folded_b32_ms" in t else "")
+        + ") |",
     ]
     be = r.get("backends")
     if be:  # older JSONs have no backend comparison
         b1, b32 = be["batches"]["1"], be["batches"]["32"]
-        lines.append(f"| served default (onnx: folded policy in ONNX Runtime), batch 1 / 32 | {_f(b1['onnx']['ms'])} / "
-                     f"{_f(b32['onnx']['ms'])} ms ({_f(b1['onnx']['speedup_vs_eager'], 2)}x / "
-                     f"{_f(b32['onnx']['speedup_vs_eager'], 2)}x vs plain; folded torch in the same run "
-                     f"{_f(b1['folded']['ms'])} / {_f(b32['folded']['ms'])} ms) |")
+        lines.append(f"| backends, batch 1 / 32 (eager, folded, ONNX Runtime) | "
+                     + "; ".join(f"{k} {_f(b1[k]['ms'])} / {_f(b32[k]['ms'])} ms" for k in ("eager", "folded", "onnx"))
+                     + f" (ONNX export at load: {_f(be['startup_s']['onnx'] - be['startup_s']['folded'])} s) |")
     lines += [
         f"| Act over gRPC, one stream (p50 / p99) | {_f(s['grpc_p50_ms'], 2)} / {_f(s['grpc_p99_ms'], 2)} ms |",
         f"| same call in-process (p50) | {_f(s['inproc_p50_ms'], 2)} ms |",

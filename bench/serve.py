@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from flowpolicy.policy.fold import fold_policy
+from flowpolicy.policy.onnx_backend import OnnxPolicy
 from flowpolicy.server import bench as server_bench
 from flowpolicy.server.models import Payload, ServedModel
 
@@ -54,11 +55,16 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
             with torch.inference_mode():
                 return p.predict_action(points, agent_pos, noise=noise)
         return f
-    t = interleaved({"plain": call(pol), "optimized": call(folded)}, runs, warmup=1)
+    onnx = OnnxPolicy.build(folded)  # the served default on the CPU
+
+    def served():
+        return torch.from_numpy(onnx.run(points.numpy(), agent_pos.numpy(), noise.numpy()))
+    t = interleaved({"plain": call(pol), "folded": call(folded), "optimized": served}, runs, warmup=1)
     plain, opt = median_ms(t["plain"]), median_ms(t["optimized"])
     with torch.inference_mode():
-        diff = (call(pol)() - call(folded)()).abs().max().item()
-    return {"plain_b32_ms": plain, "optimized_b32_ms": opt, "speedup_vs_plain_b32": plain / opt, "max_abs_diff_b32": diff}
+        diff = (call(pol)() - served()).abs().max().item()
+    return {"plain_b32_ms": plain, "optimized_b32_ms": opt, "speedup_vs_plain_b32": plain / opt, "max_abs_diff_b32": diff,
+            "folded_b32_ms": median_ms(t["folded"]), "optimized_backend": "onnx"}
 
 
 def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),

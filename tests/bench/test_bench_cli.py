@@ -16,7 +16,8 @@ def test_nfe_writes_its_figures(tmp_path):
         assert key in r
     assert r["preset"] == "tiny" and r["device"] == "cpu"
     assert r["ddim10_ms"] > r["flowpolicy_ms"] > 0  # ten network evaluations cost more than one
-    assert r["max_abs_diff"] < 1e-5
+    assert r["max_abs_diff"] < 1e-5 and r["folded_max_abs_diff"] < 1e-5
+    assert r["optimized_backend"] == "onnx" and r["folded_ms"] > 0  # optimized = the served default on the CPU
 
 
 def test_backends_compares_every_cpu_backend(tmp_path):
