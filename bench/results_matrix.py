@@ -91,6 +91,13 @@ NOTES: dict[Run, str] = {
         "one evaluation episode recorded afterwards (`fp-eval --ckpt runs/results/assembly/flowpolicy-s0.pt --task "
         "assembly --episodes 1 --seeds 0 --full-episodes --record assembly.mp4`) shows the failure: the policy "
         "reaches, grasps and lifts the ring, then carries it past the peg instead of down onto it"),
+    Run("hammer", "flowpolicy", 0): (
+        "one evaluation episode recorded the same way (`--task hammer`) shows the failure: the gripper goes down to "
+        "the hammer's handle and then on towards the nail box without having picked the hammer up. What was tried: "
+        "the same run with twice the budget (`fp-bench results --runs hammer/flowpolicy/s0 --steps 3000 --work "
+        "runs/diag --docs runs/diag/docs --report runs/diag/RESULTS.md --ship none`; its JSON is `docs/results/diagnostics/`; FlowPolicy only, so not a "
+        "row of this table) reached 5.0% (3/60) with held-out action MSE 0.0198 (0.0457 here): a longer budget "
+        "alone does not fix this task"),
 }
 
 
