@@ -2,7 +2,7 @@
 
 `OnnxPolicy.build(policy)` exports the whole inference path, normalization, encoder, the one-step (or
 DDIM) sampler and the executed slice, to an in-memory ONNX graph with a dynamic batch axis, opens an
-ONNX Runtime session on it and checks it against the torch policy on a random batch before returning.
+ONNX Runtime session on it and checks it against the torch policy on random batches of 1 and 3.
 Nothing is written to disk, so there is no cache to keep valid: the export takes a few seconds for the
 paper-size net (less than the checkpoint load) and runs once at start-up.
 
