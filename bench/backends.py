@@ -46,7 +46,7 @@ def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (
     for b in batches:
         inputs = example_inputs(plain, b, "cpu")
         fns = {"eager": _torch_call(plain.predict_action, inputs), "folded": _torch_call(folded.predict_action, inputs),
-               "onnx": lambda inputs=inputs: onnx.run(*(x.numpy() for x in inputs))}
+               "onnx": _torch_call(onnx.predict_action, inputs)}
         if compiled is not None:
             fns["compiled"] = _torch_call(compiled, inputs)
             t0 = time.perf_counter()

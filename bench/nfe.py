@@ -49,8 +49,7 @@ def run(preset: str = "paper", n_points: int = 512, runs: int = 30, device: str 
     fns = {"flowpolicy": call(pol["flowpolicy"]), "folded": call(folded), "ddim10": call(pol["ddim10"]),
            "ddim10_folded": call(folded_ddim)}
     if device == "cpu":  # "optimized" is what fp-serve serves by default: the folded net in ONNX Runtime on CPU
-        onnx = OnnxPolicy.build(folded)
-        fns["optimized"] = lambda: torch.from_numpy(onnx.run(points.numpy(), agent_pos.numpy(), noise.numpy()))
+        fns["optimized"] = call(OnnxPolicy.build(folded))
     else:
         fns["optimized"] = fns["folded"]
     times = interleaved(fns, runs)

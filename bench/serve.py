@@ -55,10 +55,7 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
             with torch.inference_mode():
                 return p.predict_action(points, agent_pos, noise=noise)
         return f
-    onnx = OnnxPolicy.build(folded)  # the served default on the CPU
-
-    def served():
-        return torch.from_numpy(onnx.run(points.numpy(), agent_pos.numpy(), noise.numpy()))
+    served = call(OnnxPolicy.build(folded))  # the served default on the CPU
     t = interleaved({"plain": call(pol), "folded": call(folded), "optimized": served}, runs, warmup=1)
     plain, opt = median_ms(t["plain"]), median_ms(t["optimized"])
     with torch.inference_mode():

@@ -99,6 +99,10 @@ class OnnxPolicy:
         """(B, To, N, 3), (B, To, Ds), (B, H, Da) float32 -> (B, executed_steps, Da) float32."""
         return self.session.run(None, {"points": points, "agent_pos": agent_pos, "noise": noise})[0]
 
+    def predict_action(self, points: torch.Tensor, agent_pos: torch.Tensor, *, noise: torch.Tensor) -> torch.Tensor:
+        """Policy.predict_action's signature over the session (CPU tensors in and out), for side-by-side use."""
+        return torch.from_numpy(self.run(points.numpy(), agent_pos.numpy(), noise.numpy()))
+
     def _check(self, policy: Policy, atol: float) -> None:
         for batch in (1, 3):  # two sizes: the batch axis must really be dynamic
             inputs = _example(policy, batch, seed=batch)

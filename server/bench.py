@@ -28,6 +28,7 @@ import numpy as np
 from flowpolicy.client import AsyncPolicyClient, PolicyClient
 from flowpolicy.client.protocol import build_request
 from flowpolicy.server import pingpong
+from flowpolicy.server.models import BACKENDS
 from flowpolicy.v1 import policy_pb2 as pb
 
 
@@ -262,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=3.0, help="seconds measured per throughput point")
     p.add_argument("--streams", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (medians reported)")
-    p.add_argument("--backend", default="auto", choices=["auto", "onnx", "folded", "eager"])
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     r = run(args.preset, args.n_points, args.torch_threads, args.latency_requests, args.duration, args.streams,
