@@ -177,7 +177,9 @@ def train(
             if val is not None:
                 rec["val_mse"] = held_out_mse(ema.model, val, device, tc.seed)
             if on_eval is not None:
+                paused = time.perf_counter()
                 rec.update(on_eval(step, ema.model) or {})
+                t0 += time.perf_counter() - paused      # training seconds exclude the hook's (rollouts') time
             history.append(rec)
             bar.set_postfix({k: f"{v:.3g}" for k, v in rec.items() if k in ("loss", "val_mse", "success")})
         if step % tc.ckpt_every == 0 or step == tc.steps:

@@ -39,6 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-episodes", type=int, default=1, help="episodes held out for the sample-MSE signal")
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--rollout-episodes", type=int, default=0,
+                   help="at each --eval-every point, also run this many simulator episodes of the task with the EMA "
+                        "policy and record the success rate (the paper's top-5 protocol figure; default 0: off)")
+    p.add_argument("--rollout-seed", type=int, default=0, help="environment seed of those episodes (default 0)")
+    p.add_argument("--rollout-max-steps", type=int, help="steps per rollout episode (default: the task family's)")
     p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch intra-op threads")
@@ -72,9 +77,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     task = args.task or data.attrs.get("task", "unknown")
     obs_meta = data.attrs.get("observation", {})
+    on_eval = None
+    if args.rollout_episodes:
+        from flowpolicy.sim_worker.cli_common import user_errors
+        from flowpolicy.sim_worker.train_rollouts import rollout_hook
+        with user_errors("fp-train"):   # unknown task, pipeline mismatch: one line, before training starts
+            on_eval = rollout_hook(task, obs_meta, config.spec, episodes=args.rollout_episodes,
+                                   seed=args.rollout_seed, max_steps=args.rollout_max_steps)
     try:
         result = train(data, config, tc, args.out, task=task, obs_meta=obs_meta, resume=args.resume,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, on_eval=on_eval)
     except KeyboardInterrupt:
         print(f"fp-train: interrupted; resume with the same command plus --resume", file=sys.stderr)
         return 130

@@ -1,4 +1,5 @@
-"""A FlowPolicy checkpoint run in-process, as a policy for the episode runner (fp-eval).
+"""A FlowPolicy checkpoint run in-process, as a policy for the episode runner (fp-eval, and the rollouts
+of fp-train --rollout-episodes, which pass the policy being trained as an in-memory Checkpoint).
 
 Keeps the episode's observation history itself (``ObservationHistory``: the last n_obs_steps frames,
 the first frame repeated after a reset) and supports ``observe`` so the runner can feed it the
@@ -11,15 +12,19 @@ import numpy as np
 
 
 class LocalPolicy:
-    def __init__(self, ckpt_path: str, device: str = "cpu", noise_seed: int | None = 0):
+    def __init__(self, ckpt, device: str = "cpu", noise_seed: int | None = 0):
+        """`ckpt`: a checkpoint path, or an already loaded `flowpolicy.policy.checkpoint.Checkpoint`."""
         import torch
 
-        from flowpolicy.policy.checkpoint import load_checkpoint
+        from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
         from flowpolicy.policy.history import ObservationHistory
 
         self._torch = torch
-        self.ckpt = load_checkpoint(ckpt_path, device=device)
-        self.path, self.device = str(ckpt_path), device
+        if isinstance(ckpt, Checkpoint):
+            self.ckpt, self.path = ckpt, f"<in-memory {ckpt.name}>"
+        else:
+            self.ckpt, self.path = load_checkpoint(ckpt, device=device), str(ckpt)
+        self.device = device
         self.spec = self.ckpt.spec
         self.n_obs_steps = self.spec.n_obs_steps
         self.history = ObservationHistory(self.spec.n_obs_steps)
