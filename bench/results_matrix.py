@@ -19,11 +19,20 @@ TASKS = ("door-open", "assembly", "button-press-wall", "drawer-open", "hammer")
 METHODS = ("flowpolicy", "ddim")
 
 
+# The optimizer settings of the matrix, chosen on held-out action MSE only (the demo episode held out of
+# training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3
+# instead of the reference's 1e-4 cut the held-out MSE of FlowPolicy from 0.090 to 0.036 (5e-4: 0.044) and
+# of DDIM from 0.011 to 0.006. The reference's lr 1e-4 with 500 warm-up steps is made for ~45k steps; this
+# CPU budget is 1k.
+LR = 1e-3
+WARMUP = 200
+
+
 @dataclass(frozen=True)
 class Settings:
     """What every run of one matrix shares: the same data, network, budget and evaluation episodes."""
     preset: str = "cpu-small"
-    steps: int = 1500
+    steps: int = 1000
     batch_size: int = 64
     n_points: int = 512
     demos: int = 10                  # training demos; one more episode is collected and held out (learning curve)
@@ -31,13 +40,19 @@ class Settings:
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     episodes: int = 20               # per evaluation seed
     max_steps: int | None = None     # episode length (None: the task family's, 200 for Metaworld)
-    eval_every: int = 250            # held-out action-MSE points of the learning curve
+    eval_every: int = 125            # held-out action-MSE points of the learning curve (and rollouts)
     threads: int = 1                  # runs go side by side on a shared CPU: one intra-op thread each
+    lr: float = LR
+    warmup: int = WARMUP
+    rollout_episodes: int = 10       # simulator episodes at each eval point (the paper's top-5 figure); 0: none
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "n_points", "demos", "episodes", "eval_every", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0 or self.rollout_episodes < 0 or self.warmup < 0:
+            raise ValueError(f"lr must be > 0, warmup and rollout_episodes >= 0; got {self.lr}, {self.warmup}, "
+                             f"{self.rollout_episodes}")
         if not self.eval_seeds:
             raise ValueError("eval_seeds must not be empty")
 
@@ -82,23 +97,20 @@ DECLARED: tuple[Run, ...] = (
 SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-open.pt"}
 
 
-# What happened to a run that its JSON does not say; printed under the table.
-NOTES: dict[Run, str] = {
-    Run("door-open", "ddim", 0): (
-        "started with a 3000-step budget, stopped after its step-500 checkpoint and resumed with --steps 1500 "
-        "(steps 1-500 are the same either way: the 500 warm-up steps and the batches do not depend on the total)"),
-    Run("assembly", "flowpolicy", 0): (
-        "one evaluation episode recorded afterwards (`fp-eval --ckpt runs/results/assembly/flowpolicy-s0.pt --task "
-        "assembly --episodes 1 --seeds 0 --full-episodes --record assembly.mp4`) shows the failure: the policy "
-        "reaches, grasps and lifts the ring, then carries it past the peg instead of down onto it"),
-    Run("hammer", "flowpolicy", 0): (
-        "one evaluation episode recorded the same way (`--task hammer`) shows the failure: the gripper goes down to "
-        "the hammer's handle and then on towards the nail box without having picked the hammer up. What was tried: "
-        "the same run with twice the budget (`fp-bench results --runs hammer/flowpolicy/s0 --steps 3000 --work "
-        "runs/diag --docs runs/diag/docs --report runs/diag/RESULTS.md --ship none`; its JSON is `docs/results/diagnostics/`; FlowPolicy only, so not a "
-        "row of this table) reached 5.0% (3/60) with held-out action MSE 0.0198 (0.0457 here): a longer budget "
-        "alone does not fix this task"),
+# Earlier matrices kept for comparison: folder under the docs folder -> (title, what differed and what it
+# showed). The report shows their summary tables below the current one.
+ARCHIVES: dict[str, tuple[str, str]] = {
+    "lr1e-4": ("the reference learning rate (lr 1e-4)", (
+        "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
+        "rollouts; otherwise the same data, network, batch and evaluation episodes). Its recorded episodes showed "
+        "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
+        "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
+        "FlowPolicy with twice the budget (3000 steps, `docs/results/diagnostics/`) reached 5.0%. Its door-open DDIM "
+        "run started with a 3000-step budget and was resumed after its step-500 checkpoint with --steps 1500.")),
 }
+
+# What happened to a run that its JSON does not say; printed under the table.
+NOTES: dict[Run, str] = {}
 
 
 def parse_run(text: str) -> Run:
@@ -156,7 +168,16 @@ def train_argv(run: Run, s: Settings, lay: Layout) -> list[str]:
     return ["--data", str(lay.dataset(run.task)), "--out", str(lay.ckpt(run)), "--preset", s.preset,
             "--method", run.method, "--steps", str(s.steps), "--batch-size", str(s.batch_size),
             "--seed", str(run.seed), "--n-points", str(s.n_points), "--val-episodes", "1",
-            "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--no-progress", "--resume"]
+            "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--lr", f"{s.lr:g}",
+            "--warmup", str(s.warmup), "--no-progress",
+            "--resume", *rollout_argv(s)]
+
+
+def rollout_argv(s: Settings) -> list[str]:
+    """In-training rollouts: env seed 0 of the evaluation stream, so every run is scored on the same layouts."""
+    if not s.rollout_episodes:
+        return []
+    return ["--rollout-episodes", str(s.rollout_episodes)] + (["--rollout-max-steps", str(s.max_steps)] if s.max_steps else [])
 
 
 def eval_argv(run: Run, s: Settings, lay: Layout) -> list[str]:

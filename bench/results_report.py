@@ -11,7 +11,7 @@ import os
 from dataclasses import fields
 from pathlib import Path
 
-from .results_matrix import NOTES, Layout, Run, Settings
+from .results_matrix import ARCHIVES, NOTES, Layout, Run, Settings
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
 
@@ -69,6 +69,10 @@ def _final_mse(rec: dict) -> str:
     return f"{vals[-1]:.4f}" if vals else "-"
 
 
+def _top5(rec: dict) -> str:
+    return "-" if rec.get("protocol_top5") is None else f"{100 * rec['protocol_top5']:.1f}"
+
+
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert."""
     import numpy as np
@@ -98,6 +102,23 @@ def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: li
     return lines
 
 
+def _protocol_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
+    """Per task and method: the paper's top-5 in-training figure beside the fixed final-checkpoint one."""
+    import numpy as np
+    if not any(rec.get("protocol_top5") is not None for rec in results.values()):
+        return []
+    lines = ["| task | FlowPolicy top-5 (fixed) | DDIM top-5 (fixed) |", "|---|---|---|"]
+    for task in tasks:
+        cells = []
+        for method in ("flowpolicy", "ddim"):
+            recs = [rec for r, rec in results.items() if (r.task, r.method) == (task, method)
+                    and rec.get("protocol_top5") is not None]
+            cells.append(f"{100 * np.mean([r['protocol_top5'] for r in recs]):.1f} "
+                         f"({100 * np.mean([r['success_mean'] for r in recs]):.1f})" if recs else "-")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     """The goal (FlowPolicy >= 90% mean over the tasks and >= DDIM at equal budget), checked, shortfalls named."""
     import numpy as np
@@ -123,9 +144,8 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
         else:
             lines.append(f"- {t}: the DDIM baseline has not been run yet.")
         if f < 0.9:
-            lines.append(f"- {t}: FlowPolicy falls short of 90%; the budget was not raised and nothing was tuned on the "
-                         "evaluation episodes (the next thing to try is a longer step budget, declared in "
-                         "`bench/results_matrix.py`).")
+            lines.append(f"- {t}: FlowPolicy falls short of 90% at this budget; nothing was tuned on the evaluation "
+                         "episodes (the settings are declared in `bench/results_matrix.py`).")
     return lines
 
 
@@ -145,8 +165,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "## Protocol", "",
            f"- Data: {s.demos} scripted-expert demos per task (`fp-collect`, demo layout stream, seed {s.demo_seed}), "
            f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud.",
-           f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW (cosine schedule, "
-           "500 warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
+           f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW at lr {s.lr:g} "
+           f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
            "The budget is sized for this 2-core CPU: a calibration run trained 2.3 FlowPolicy steps/s on the idle machine, so "
            f"{s.steps} steps is ~{s.steps / 2.3 / 60:.0f} min idle; the wall times below are longer because the "
            "machine was shared with other jobs.",
@@ -155,27 +175,43 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
            "set at any step. Success is given as mean +- std (ddof 0) of the per-seed rates, in percent. "
            "The scripted expert runs the same episodes.",
-           "- Nothing was tuned on the evaluation episodes. The paper's protocol figure (mean of the top-5 evaluations "
-           "during training) was not computed: it needs periodic evaluations during training that this CPU budget did "
-           "not allow; only the fixed final-checkpoint figure is reported.",
+           "- Nothing was tuned on the evaluation episodes. " + (
+               f"The paper's protocol figure is reported beside the fixed one, labelled: at every {s.eval_every}-step "
+               f"evaluation point the EMA policy also ran {s.rollout_episodes} episodes of environment seed 0 "
+               "(`fp-train --rollout-episodes`), and the figure is the mean of the 5 best of those in-training "
+               "evaluations. It selects on evaluation episodes, so it is optimistic by construction; the fixed "
+               "final-checkpoint figure is the headline." if s.rollout_episodes else
+               "The paper's protocol figure (mean of the top-5 evaluations during training) was not computed for these "
+               "runs: they were trained without in-training rollouts."),
            "- Inference ms: median wall time of one policy call (observation history -> action chunk) at batch 1 inside "
            "`fp-eval`, 1 torch thread, on the shared machine below.", ""]
     out += ["## Summary (success %, fixed final checkpoint)", ""] + _summary_lines(results, experts, tasks) + [""]
+    proto = _protocol_lines(results, tasks)
+    if proto:
+        out += ["## The paper's protocol figure (top-5 of in-training evaluations; optimistic)", "",
+                "Mean of the 5 best in-training evaluations, with the fixed final-checkpoint figure of the same runs "
+                "in parentheses; success %.", ""] + proto + [""]
     out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
+    for folder, (title, about) in ARCHIVES.items():
+        old_runs, old_experts = load_results(lay.docs / folder)
+        if old_runs:
+            out += [f"## Earlier matrix: {title}", "", f"{about} Its result JSONs are in "
+                    f"`{os.path.relpath(lay.docs / folder, lay.report.parent)}/`.", ""]
+            out += _summary_lines(old_runs, old_experts, tasks) + [""]
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
-            "inference ms (p50) | training time | steps | held-out action MSE (last) |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "inference ms (p50) | training time | steps | held-out action MSE (last) | top-5 protocol % |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (tasks.index(r.task) if r.task in tasks else 99, r.method, r.seed)):
         rec = results[r]
         out.append(f"| {r.task} | {METHOD_NAMES[r.method]} | {r.seed} | {rec['nfe']} | "
                    f"{_pct(rec['success_mean'], rec['success_std'])} ({rec['successes']}/{rec['episodes']}) | "
                    f"{_seeds(rec)} | {rec['inference_ms']['p50']:.1f} | {rec['train_seconds'] / 60:.1f} min | {rec['steps']} | "
-                   f"{_final_mse(rec)} |")
+                   f"{_final_mse(rec)} | {_top5(rec)} |")
     for task in tasks:
         if task in experts:
             ex = experts[task]
-            out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - | - |")
+            out.append(f"| {task} | scripted expert | - | - | {_pct(ex['success_mean'], ex['success_std'])} | {_seeds(ex)} | - | - | - | - | - |")
     # notes describe the declared matrix's runs: not a run made with other settings (e.g. a test's)
     notes = [f"- `{r.label}`: {NOTES[r]}." for r in results if r in NOTES and results[r]["settings"] == Settings().to_dict()]
     if notes:

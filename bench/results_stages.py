@@ -12,6 +12,8 @@ import os
 import platform
 from pathlib import Path
 
+from flowpolicy.sim_worker.train_rollouts import top_k_mean
+
 from .results_matrix import (Layout, Run, Settings, collect_argv, eval_argv, expert_argv, per_call_eval_argv, shell,
                              train_argv)
 
@@ -80,9 +82,12 @@ def ensure_trained(run: Run, s: Settings, lay: Layout, log) -> dict:
     if ckpt.exists():
         header = read_ckpt_header(ckpt)
         prov = header.get("provenance", {})
-        if prov.get("steps") != s.steps or header.get("method") != run.method or prov.get("seed") != run.seed:
+        tc = prov.get("train", {})
+        if (prov.get("steps") != s.steps or header.get("method") != run.method or prov.get("seed") != run.seed
+                or tc.get("lr") != s.lr or tc.get("warmup_steps") != min(s.warmup, s.steps)):
             raise ResultsError(f"{ckpt}: trained with other settings (steps {prov.get('steps')}, method "
-                               f"{header.get('method')}, seed {prov.get('seed')}); move it away to retrain")
+                               f"{header.get('method')}, seed {prov.get('seed')}, lr {tc.get('lr')}, warm-up "
+                               f"{tc.get('warmup_steps')}); move it away to retrain")
         if prov.get("steps_done") == s.steps:
             return header
     ensure_dataset(run.task, s, lay, log)
@@ -93,13 +98,13 @@ def ensure_trained(run: Run, s: Settings, lay: Layout, log) -> dict:
 
 
 def training_history(ckpt: Path) -> list[dict]:
-    """The learning curve fp-train kept in <ckpt>.state: [{step, seconds, loss, val_mse}, ...]."""
+    """The learning curve fp-train kept in <ckpt>.state: [{step, seconds, loss, val_mse[, success]}, ...]."""
     import torch
     state = ckpt.with_name(ckpt.name + ".state")
     if not state.exists():
         return []
     st = torch.load(state, map_location="cpu", weights_only=True)
-    return [{k: r[k] for k in ("step", "seconds", "loss", "val_mse") if k in r} for r in json.loads(st["history"])]
+    return [{k: r[k] for k in ("step", "seconds", "loss", "val_mse", "success") if k in r} for r in json.loads(st["history"])]
 
 
 def ensure_evaluated(run: Run, s: Settings, lay: Layout, log) -> dict:
@@ -117,6 +122,7 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
     cfg = header["config"]
     nfe = cfg["ddim" if run.method == "ddim" else "consistency"]["num_inference_steps"]
     mean, std = _per_seed_stats(summary["per_seed_success_rate"])
+    history = training_history(ckpt)
     eps = summary["episodes"]
     if len(eps) != s.episodes * len(s.eval_seeds):
         raise ResultsError(f"{lay.eval_json(run)}: {len(eps)} episodes, expected {s.episodes * len(s.eval_seeds)}")
@@ -128,7 +134,9 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
         "successes": sum(bool(e["success"]) for e in eps), "episodes": len(eps),
         "eval_seeds": list(s.eval_seeds), "layout_stream": summary["layout_stream"],
         "inference_ms": {k: summary["latency_ms"][k] for k in ("p50", "p90", "p99", "mean")},
-        "history": training_history(ckpt),
+        "history": history,
+        # The paper's protocol figure: mean of the top-5 in-training rollout evaluations (optimistic by design).
+        "protocol_top5": top_k_mean(history),
         "checkpoint": {"path": str(ckpt), "bytes": ckpt.stat().st_size, "sha256": sha256(ckpt),
                        "data_hash": prov.get("data_hash"), "finished": prov.get("finished")},
         "commands": {"collect": shell("fp-collect", collect_argv(run.task, s, lay)),

@@ -14,7 +14,7 @@ from flowpolicy.bench import results
 from flowpolicy.bench.results_matrix import DECLARED, Run, parse_run
 
 TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
-        "--max-steps", "100", "--eval-every", "5", "--threads", "1"]
+        "--max-steps", "100", "--eval-every", "5", "--threads", "1", "--rollout-episodes", "1"]
 RUN = "door-open/flowpolicy/s0"
 
 
@@ -45,6 +45,10 @@ def test_result_json_matches_the_env_episodes(pipeline):
         ("door-open", "flowpolicy", "tiny", 1, 10, 2)
     assert rec["train_seconds"] > 0 and rec["inference_ms"]["p50"] > 0
     assert [h["step"] for h in rec["history"]] == [5, 10] and all(h["val_mse"] > 0 for h in rec["history"])
+    # one in-training rollout episode per eval point; the protocol figure is the mean of the (at most 5) best
+    rates = [h["success"] for h in rec["history"]]
+    assert set(rates) <= {0.0, 1.0} and rec["protocol_top5"] == pytest.approx(sum(rates) / len(rates))
+    assert "--rollout-episodes 1 --rollout-max-steps 100" in rec["commands"]["train"]
     assert rec["commands"]["train"].startswith("fp-train --data ") and "--preset tiny" in rec["commands"]["train"]
 
 
@@ -66,6 +70,21 @@ def test_report_lists_rows_pending_runs_and_plot(pipeline):
     for r in pending:
         assert f"`fp-bench results --runs {r.label}`" in text
     assert (pipeline / "results_learning_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "## The paper's protocol figure" in text and "| door-open | " in text.split("protocol figure")[1]
+
+
+def test_report_summarises_an_archived_matrix_below_the_current_one(pipeline, tmp_path):
+    docs = tmp_path / "docs"
+    (docs / "lr1e-4").mkdir(parents=True)
+    for name in ("door-open__flowpolicy__s0.json", "door-open__expert.json"):
+        (docs / "lr1e-4" / name).write_text((pipeline / "docs" / name).read_text())
+    assert results.main(["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"),
+                         "--report-only", "--ship", "none"]) == 0
+    text = (tmp_path / "R.md").read_text()
+    current, archived = text.split("## Earlier matrix: the reference learning rate")
+    assert "| door-open | pending | pending |" in current       # the archive is not counted as a current result
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    assert f"| door-open | {100 * rec['success_mean']:.1f} | pending |" in archived
 
 
 def test_shipped_checkpoint_is_ema_only_with_provenance(pipeline):
@@ -105,6 +124,8 @@ def test_checkpoint_from_other_settings_is_refused(pipeline, tmp_path, capsys):
     assert results.main(args) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "trained with other settings" in err[0]
+    assert results.main(_args(tmp_path, "--runs", RUN, "--lr", "3e-4")) == 1     # same steps, another lr
+    assert "lr 0.001" in capsys.readouterr().err
 
 
 def test_parse_run():
