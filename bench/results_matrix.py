@@ -102,7 +102,7 @@ SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-
 ARCHIVES: dict[str, tuple[str, str]] = {
     "lr1e-4": ("the reference learning rate (lr 1e-4)", (
         "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
-        "rollouts; otherwise the same data, network, batch and evaluation episodes). Its recorded episodes showed "
+        "rollouts; otherwise the same data, network, batch and evaluation episodes. Its recorded episodes showed "
         "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
         "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
         "FlowPolicy with twice the budget (3000 steps, `docs/results/diagnostics/`) reached 5.0%. Its door-open DDIM "

@@ -36,7 +36,8 @@ def _seeds(rec: dict) -> str:
 
 
 def plot(results: dict[Run, dict], path: Path) -> bool:
-    """Held-out action MSE of the EMA policy vs training step, one line per run; False if no history."""
+    """Per task: held-out action MSE of the EMA policy vs training step, one line per run, and below it the
+    in-training rollout success where the runs recorded one; False if no run has a history."""
     curves = [(r, rec["history"]) for r, rec in results.items() if any("val_mse" in h for h in rec.get("history", []))]
     if not curves:
         return False
@@ -45,17 +46,26 @@ def plot(results: dict[Run, dict], path: Path) -> bool:
     import matplotlib.pyplot as plt
 
     tasks = sorted({r.task for r, _ in curves})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
-        for r, hist in sorted((c for c in curves if c[0].task == task), key=lambda c: (c[0].method, c[0].seed)):
-            pts = [(h["step"], h["val_mse"]) for h in hist if "val_mse" in h]
-            ax.plot(*zip(*pts), label=f"{r.method} s{r.seed}", linestyle="-" if r.method == "flowpolicy" else "--")
-        ax.set_yscale("log")
-        ax.set_title(task)
-        ax.set_xlabel("training step")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("held-out action MSE (EMA policy)")
+    rows = [("val_mse", "held-out action MSE (EMA policy)")]
+    if any("success" in h for _, hist in curves for h in hist):
+        rows.append(("success", "in-training rollout success"))
+    fig, axes = plt.subplots(len(rows), len(tasks), figsize=(4.2 * len(tasks), 3.4 * len(rows)), squeeze=False)
+    for row, (key, ylabel) in enumerate(rows):
+        for ax, task in zip(axes[row], tasks):
+            for r, hist in sorted((c for c in curves if c[0].task == task), key=lambda c: (c[0].method, c[0].seed)):
+                pts = [(h["step"], h[key]) for h in hist if h.get(key) is not None]
+                if pts:
+                    ax.plot(*zip(*pts), label=f"{r.method} s{r.seed}",
+                            linestyle="-" if r.method == "flowpolicy" else "--", marker="." if key == "success" else None)
+            if key == "val_mse":
+                ax.set_yscale("log")
+                ax.set_title(task)
+            else:
+                ax.set_ylim(-0.05, 1.05)
+            ax.set_xlabel("training step")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[row][0].set_ylabel(ylabel)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -115,6 +125,27 @@ def _protocol_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
                     and rec.get("protocol_top5") is not None]
             cells.append(f"{100 * np.mean([r['protocol_top5'] for r in recs]):.1f} "
                          f"({100 * np.mean([r['success_mean'] for r in recs]):.1f})" if recs else "-")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: list[str]) -> list[str]:
+    """Per task and method: this matrix's success beside an earlier matrix's, and the change."""
+    import numpy as np
+
+    def mean(results, task, method):
+        vals = [rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (task, method)]
+        return float(np.mean(vals)) if vals else None
+
+    lines = ["| task | FlowPolicy: this matrix / earlier | DDIM: this matrix / earlier |", "|---|---|---|"]
+    for task in tasks:
+        cells = []
+        for method in ("flowpolicy", "ddim"):
+            now, before = mean(current, task, method), mean(earlier, task, method)
+            if now is None or before is None:
+                cells.append("-")
+            else:
+                cells.append(f"{100 * now:.1f} / {100 * before:.1f} ({100 * (now - before):+.1f})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines
 
@@ -198,6 +229,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
             out += [f"## Earlier matrix: {title}", "", f"{about} Its result JSONs are in "
                     f"`{os.path.relpath(lay.docs / folder, lay.report.parent)}/`.", ""]
             out += _summary_lines(old_runs, old_experts, tasks) + [""]
+            out += ["The same tasks in both matrices (success %, fixed final checkpoint, mean over training seeds):",
+                    ""] + _versus_lines(results, old_runs, tasks) + [""]
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
             "inference ms (p50) | training time | steps | held-out action MSE (last) | top-5 protocol % |",
@@ -226,8 +259,10 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
     if has_plot:
         out += ["", "## Learning curves", "",
                 f"![held-out action MSE vs training step]({os.path.relpath(png, lay.report.parent)})", "",
-                "Action MSE of the EMA policy's samples on the held-out demo episode, every "
-                f"{s.eval_every} steps (the consistency loss itself is ~1e-5 by construction and says little)."]
+                "Top: action MSE of the EMA policy's samples on the held-out demo episode, every "
+                f"{s.eval_every} steps (the consistency loss itself is ~1e-5 by construction and says little)."
+                + (f" Bottom: success of the {s.rollout_episodes} in-training rollout episodes at the same points."
+                   if s.rollout_episodes else "")]
     if shipped:
         out += ["", "## Shipped checkpoints", ""]
         for r, p in shipped.items():

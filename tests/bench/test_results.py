@@ -84,7 +84,13 @@ def test_report_summarises_an_archived_matrix_below_the_current_one(pipeline, tm
     current, archived = text.split("## Earlier matrix: the reference learning rate")
     assert "| door-open | pending | pending |" in current       # the archive is not counted as a current result
     rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
-    assert f"| door-open | {100 * rec['success_mean']:.1f} | pending |" in archived
+    pct = f"{100 * rec['success_mean']:.1f}"
+    assert f"| door-open | {pct} | pending |" in archived
+    # with the same run in the current matrix too, the comparison table shows both and a zero change
+    (docs / "door-open__flowpolicy__s0.json").write_text((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    assert results.main(["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"),
+                         "--report-only", "--ship", "none"]) == 0
+    assert f"| door-open | {pct} / {pct} (+0.0) | - |" in (tmp_path / "R.md").read_text()
 
 
 def test_shipped_checkpoint_is_ema_only_with_provenance(pipeline):
