@@ -50,7 +50,10 @@ def test_ctrl_c_leaves_the_finished_episodes(tmp_path):
     out = tmp_path / "int.zarr"
     proc = subprocess.Popen([sys.executable, "-m", "flowpolicy.sim_worker.collect_cli", "--task", "button-press-wall",
                              "--episodes", "50", "--max-steps", "90", "--out", str(out), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # a test run started in the background (`cmd &` in a script) inherits SIGINT ignored,
+                            # and Python then installs no KeyboardInterrupt handler: give the child Ctrl-C back
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         ends = []
