@@ -109,6 +109,20 @@ ARCHIVES: dict[str, tuple[str, str]] = {
         "run started with a 3000-step budget and was resumed after its step-500 checkpoint with --steps 1500.")),
 }
 
+# What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
+FINDINGS: tuple[str, ...] = (
+    "The learning rate was chosen on held-out action MSE, and that choice did not carry over to closed-loop "
+    "success: against the earlier lr 1e-4 / 1500-step matrix (below), FlowPolicy's final held-out MSE fell 2-3x "
+    "on every task (door-open 0.063 -> 0.023, drawer-open 0.039 -> 0.018, hammer 0.046 -> 0.022) while its success "
+    "moved within seed noise, and DDIM's held-out MSE stayed where it was (drawer-open 0.0063 -> 0.0058) while "
+    "its success fell on door-open and drawer-open. One held-out demo episode's one-step MSE is a poor proxy for "
+    "success at this budget; the two matrices also differ in steps and warm-up, so the DDIM drop is not the "
+    "learning rate's alone.",
+    "Neither matrix reaches the goal: both methods fail assembly and hammer at 10 demos and ~1k steps, and the "
+    "FlowPolicy-vs-DDIM ranking flips on door-open and drawer-open between the two settings, so at this budget "
+    "it says more about the optimizer settings than about the methods.",
+)
+
 # What happened to a run that its JSON does not say; printed under the table.
 NOTES: dict[Run, str] = {}
 

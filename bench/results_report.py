@@ -11,7 +11,7 @@ import os
 from dataclasses import fields
 from pathlib import Path
 
-from .results_matrix import ARCHIVES, NOTES, Layout, Run, Settings
+from .results_matrix import ARCHIVES, FINDINGS, NOTES, Layout, Run, Settings
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
 
@@ -223,6 +223,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
                 "Mean of the 5 best in-training evaluations, with the fixed final-checkpoint figure of the same runs "
                 "in parentheses; success %.", ""] + proto + [""]
     out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
+    if FINDINGS and results and all(rec["settings"] == Settings().to_dict() for rec in results.values()):
+        out += ["## Findings", ""] + [f"- {f}" for f in FINDINGS] + [""]
     for folder, (title, about) in ARCHIVES.items():
         old_runs, old_experts = load_results(lay.docs / folder)
         if old_runs:
