@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--n-points", type=int); g.add_argument("--demos", type=int); g.add_argument("--episodes", type=int)
     g.add_argument("--eval-seeds", help="e.g. 0,1,2"); g.add_argument("--max-steps", type=int)
     g.add_argument("--eval-every", type=int); g.add_argument("--threads", type=int); g.add_argument("--lr", type=float)
+    g.add_argument("--warmup", type=int)
     g.add_argument("--rollout-episodes", type=int, help="in-training simulator episodes per eval point (0: none)")
     return p
 
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         s = with_overrides(Settings(), preset=args.preset, steps=args.steps, batch_size=args.batch_size,
                            n_points=args.n_points, demos=args.demos, episodes=args.episodes, eval_seeds=seeds,
                            max_steps=args.max_steps, eval_every=args.eval_every, threads=args.threads,
-                           lr=args.lr, rollout_episodes=args.rollout_episodes)
+                           lr=args.lr, warmup=args.warmup, rollout_episodes=args.rollout_episodes)
         lay = Layout(Path(args.work), Path(args.docs), Path(args.report))
         runs = list(dict.fromkeys(args.runs or DECLARED))
         ships = _ships(args)
