@@ -79,6 +79,11 @@ def _final_mse(rec: dict) -> str:
     return f"{vals[-1]:.4f}" if vals else "-"
 
 
+def _runs_of(results: dict[Run, dict], task: str, method: str) -> list[dict]:
+    """The records of one (task, method), over its training seeds."""
+    return [rec for r, rec in results.items() if (r.task, r.method) == (task, method)]
+
+
 def _top5(rec: dict) -> str:
     return "-" if rec.get("protocol_top5") is None else f"{100 * rec['protocol_top5']:.1f}"
 
@@ -91,7 +96,7 @@ def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: li
     for task in tasks:
         cells = []
         for method in ("flowpolicy", "ddim"):
-            vals = [rec["success_mean"] for r, rec in results.items() if r.task == task and r.method == method]
+            vals = [rec["success_mean"] for rec in _runs_of(results, task, method)]
             if not vals:
                 cells.append("pending")
                 continue
@@ -121,8 +126,7 @@ def _protocol_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     for task in tasks:
         cells = []
         for method in ("flowpolicy", "ddim"):
-            recs = [rec for r, rec in results.items() if (r.task, r.method) == (task, method)
-                    and rec.get("protocol_top5") is not None]
+            recs = [rec for rec in _runs_of(results, task, method) if rec.get("protocol_top5") is not None]
             cells.append(f"{100 * np.mean([r['protocol_top5'] for r in recs]):.1f} "
                          f"({100 * np.mean([r['success_mean'] for r in recs]):.1f})" if recs else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
@@ -134,7 +138,7 @@ def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: lis
     import numpy as np
 
     def mean(results, task, method):
-        vals = [rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (task, method)]
+        vals = [rec["success_mean"] for rec in _runs_of(results, task, method)]
         return float(np.mean(vals)) if vals else None
 
     lines = ["| task | FlowPolicy: this matrix / earlier | DDIM: this matrix / earlier |", "|---|---|---|"]
@@ -154,8 +158,7 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     """The goal (FlowPolicy >= 90% mean over the tasks and >= DDIM at equal budget), checked, shortfalls named."""
     import numpy as np
     lines = []
-    by = {(t, m): [rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (t, m)]
-          for t in tasks for m in ("flowpolicy", "ddim")}
+    by = {(t, m): [rec["success_mean"] for rec in _runs_of(results, t, m)] for t in tasks for m in ("flowpolicy", "ddim")}
     done = [t for t in tasks if by[(t, "flowpolicy")]]
     missing = [t for t in tasks if not by[(t, "flowpolicy")]]
     if done:
