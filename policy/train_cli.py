@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "policy and record the success rate (the paper's top-5 protocol figure; default 0: off)")
     p.add_argument("--rollout-seed", type=int, default=0, help="environment seed of those episodes (default 0)")
     p.add_argument("--rollout-max-steps", type=int, help="steps per rollout episode (default: the task family's)")
+    p.add_argument("--rollout-layouts", choices=["eval", "validation"], default="eval",
+                   help="layout stream of those episodes: eval (default, the paper's protocol) or validation "
+                        "(a stream of its own, for choosing settings without touching the evaluation episodes)")
     p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch intra-op threads")
@@ -83,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         from flowpolicy.sim_worker.train_rollouts import rollout_hook
         with user_errors("fp-train"):   # unknown task, pipeline mismatch: one line, before training starts
             on_eval = rollout_hook(task, obs_meta, config.spec, episodes=args.rollout_episodes,
-                                   seed=args.rollout_seed, max_steps=args.rollout_max_steps)
+                                   seed=args.rollout_seed, max_steps=args.rollout_max_steps,
+                                   layouts=args.rollout_layouts)
     try:
         result = train(data, config, tc, args.out, task=task, obs_meta=obs_meta, resume=args.resume,
                        progress=not args.no_progress, on_eval=on_eval)

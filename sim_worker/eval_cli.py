@@ -3,7 +3,8 @@
     fp-eval --ckpt model.pt --task door-open --episodes 20 --seeds 0,1,2 --json out.json
 
 --seeds are environment seeds: episode i under seed s gets the layout of (s, i) on the evaluation
-stream, so two runs with the same seeds see the same layouts, and never the demo layouts.
+stream, so two runs with the same seeds see the same layouts, and never the demo layouts. --layouts
+validation draws from a third stream, for choosing settings without touching the evaluation episodes.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ import json
 import sys
 
 from flowpolicy.sim_worker.cli_common import add_obs_args, fail, user_errors
+from flowpolicy.sim_worker.seeding import STREAMS
+
+LAYOUT_STREAMS = sorted(STREAMS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch intra-op threads (default 1: rendering and inference alternate in this process, "
                         "and spinning OpenMP threads on a busy CPU cost more than they give for small nets)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the sampler's noise (default 0)")
-    p.add_argument("--demo-layouts", action="store_true", help="evaluate on the demo layout stream (training layouts)")
+    p.add_argument("--layouts", choices=LAYOUT_STREAMS, default="eval",
+                   help="layout stream: eval (default; what results report), validation (for choosing settings), "
+                        "demo (the training layouts)")
+    p.add_argument("--demo-layouts", dest="layouts", action="store_const", const="demo", help="same as --layouts demo")
     p.add_argument("--history", choices=["consecutive", "per-call"], default="consecutive",
                    help="frames in the policy's history: the steps just before each call (as in training "
                         "windows, default) or one per call (what a policy server sees)")
@@ -95,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.history == "per-call":
             policy = PerCallHistory(policy)
         summary = run_episodes(task, policy, seeds=seeds, episodes=args.episodes, obs=cfg,
-                               purpose="demo" if args.demo_layouts else "eval", max_steps=args.max_steps,
+                               purpose=args.layouts, max_steps=args.max_steps,
                                stop_on_success=not args.full_episodes, record=args.record,
                                record_episodes=args.record_episodes, progress=not args.no_progress)
         print_summary(summary)

@@ -1,7 +1,9 @@
 """Layout seeds: which object/goal layout an episode gets, as a function of (seed, episode) only.
 
-Demo collection and evaluation draw from separate streams, so evaluation never replays the layouts
-the demonstrations were recorded on (unless asked to, with purpose="demo"). The seed of episode i
+Demo collection, validation and evaluation draw from separate streams: evaluation never replays the
+layouts the demonstrations were recorded on (unless asked to, with purpose="demo"), and settings can be
+chosen on validation layouts (fp-train --rollout-layouts validation) without ever looking at the
+evaluation episodes that the results table reports. The seed of episode i
 under run seed s is SeedSequence([stream, s, i]) reduced to a 31-bit integer: any two runs with the
 same seeds see the same layouts, whatever else they ran before.
 """
@@ -10,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-STREAMS = {"demo": 0xDE3D, "eval": 0xE7A1}
+STREAMS = {"demo": 0xDE3D, "eval": 0xE7A1, "validation": 0x7A11}
 
 
 def layout_seed(seed: int, episode: int, purpose: str = "eval") -> int:

@@ -59,6 +59,15 @@ def test_evaluation_layouts_are_not_demo_layouts(door):
     assert layout_seed(3, 7) == layout_seed(3, 7, "eval") != layout_seed(7, 3)
 
 
+def test_validation_layouts_are_neither_demo_nor_evaluation_layouts():
+    demo = {layout_seed(0, i, "demo") for i in range(30)}
+    evals = {layout_seed(s, i, "eval") for s in (0, 1, 2) for i in range(20)}
+    val = {layout_seed(s, i, "validation") for s in (0, 1) for i in range(20)}
+    assert len(val) == 40 and not val & demo and not val & evals
+    with pytest.raises(ValueError, match="purpose must be one of"):
+        layout_seed(0, 0, "test")
+
+
 def test_agent_state_is_hand_and_both_fingers(door):
     door.reset(0)
     s = door.agent_pos()

@@ -50,6 +50,11 @@ def test_fp_eval_writes_the_summary(tiny_checkpoint, tmp_path, capsys):
     assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--max-steps", "9", "--history", "per-call",
                        "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["history"] == "per-call"
+    for flag, stream in ((["--layouts", "validation"], "validation"), (["--demo-layouts"], "demo")):
+        assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--max-steps", "3", *flag,
+                           "--json", str(out), "--no-progress"]) == 0
+        s = json.loads(out.read_text())
+        assert s["layout_stream"] == stream and s["episodes"][0]["layout_seed"] == layout_seed(0, 0, stream)
 
 
 def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys):

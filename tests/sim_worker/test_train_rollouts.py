@@ -30,6 +30,20 @@ def test_the_hook_runs_the_same_episodes_as_fp_eval(tiny_checkpoint):
     assert ref["n_episodes"] == 2 and ref["latency_ms"]["n"] == 2 * 4     # 12 steps, 3 actions per call
 
 
+def test_validation_rollouts_run_the_validation_stream(tiny_checkpoint, monkeypatch):
+    import flowpolicy.sim_worker.runner as runner
+    calls = []
+    real = runner.run_episodes
+    monkeypatch.setattr(runner, "run_episodes", lambda *a, **k: calls.append(k) or real(*a, **k))
+    ck = load_checkpoint(tiny_checkpoint)
+    got = rollout_hook("door-open", ck.obs_meta, ck.spec, episodes=1, max_steps=6, layouts="validation")(3, ck.policy)
+    ref = run_episodes("door-open", LocalPolicy(tiny_checkpoint), seeds=[0], episodes=1, max_steps=6,
+                       purpose="validation")
+    assert calls[0]["purpose"] == "validation" and got == {"success": ref["success_rate"]}
+    with pytest.raises(ValueError, match="rollout layouts"):
+        rollout_hook("door-open", ck.obs_meta, ck.spec, episodes=1, layouts="demo")
+
+
 def test_the_hook_refuses_a_policy_that_does_not_fit_the_task(tiny_checkpoint):
     ck = load_checkpoint(tiny_checkpoint)
     with pytest.raises(ValueError, match="state_dim"):
