@@ -195,12 +195,13 @@ def make_config(
     n_obs_steps: int = 2,
     n_action_steps: int = 4,
     target: str = "live",
+    delta_t: float = ConsistencyConfig.delta_t,
 ) -> PolicyConfig:
     """A config from a named preset and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     return PolicyConfig(
-        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target),
+        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t),
         method=method, preset=preset,
     )

@@ -45,6 +45,8 @@ def test_unknown_preset_and_method_are_refused():
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, method="diffusion")
     with pytest.raises(ValueError, match="target"):
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, target="slow")
+    with pytest.raises(ValueError, match="delta_t"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, delta_t=0.0)
 
 
 def test_configs_are_frozen():

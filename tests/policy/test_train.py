@@ -42,6 +42,16 @@ def test_fp_train_bad_inputs(toy, tmp_path, capsys):
     assert "no such dataset" in capsys.readouterr().err
     assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), "--n-points", "999"]) == 2
     assert "exceeds" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), "--delta-t", "1.5"]) == 2
+    assert "delta_t must be in (0, 1)" in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_fp_train_delta_t_reaches_the_checkpoint(toy, tmp_path):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--batch-size", "8", "--delta-t", "0.1", "--no-progress"]) == 0
+    assert load_checkpoint(out).config.consistency.delta_t == 0.1
 
 
 def _weights(path):
