@@ -11,6 +11,7 @@ import os
 from dataclasses import fields
 from pathlib import Path
 
+from .probe import load_probes, probe_lines
 from .results_matrix import ARCHIVES, FINDINGS, NOTES, Layout, Run, Settings
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
@@ -228,6 +229,14 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
     out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
     if FINDINGS and results and all(rec["settings"] == Settings().to_dict() for rec in results.values()):
         out += ["## Findings", ""] + [f"- {f}" for f in FINDINGS] + [""]
+    probes = load_probes(lay.docs / "probes")
+    if probes:
+        out += ["## Choosing settings on validation layouts", "",
+                "`fp-bench probe` trains one setting on one task (the same demos) and scores it on episodes of the "
+                "validation layout stream, disjoint from the demo and the evaluation layouts, so "
+                "settings can be compared on success without looking at the episodes of the table above. Each row "
+                f"is a JSON in `{os.path.relpath(lay.docs / 'probes', lay.report.parent)}/` with its exact commands.",
+                ""] + probe_lines(probes) + [""]
     for folder, (title, about) in ARCHIVES.items():
         old_runs, old_experts = load_results(lay.docs / folder)
         if old_runs:

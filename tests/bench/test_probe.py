@@ -1,0 +1,74 @@
+"""`fp-bench probe` end to end on tiny settings: the matrix's dataset -> train -> validation episodes -> JSON.
+
+The figures are checked against the env's episode flags and the validation layout stream, never asserted.
+"""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from flowpolicy.bench import cli, probe
+from flowpolicy.sim_worker.seeding import layout_seed
+from tests.helpers import make_toy_dataset
+
+TINY = ["--preset", "tiny", "--steps", "4", "--batch-size", "8", "--n-points", "64", "--eval-every", "2",
+        "--delta-t", "0.05"]
+
+
+def _args(root, name="tiny", *extra):
+    return ["--task", "door-open", "--name", name, "--episodes", "1", "--val-seeds", "0,1",
+            "--data-work", str(root / "matrix"), "--work", str(root / "probes"), "--docs", str(root / "docs"), *extra]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probe")
+    # stands in for the matrix's collected demos: the door-open pipeline's metadata, random frames
+    make_toy_dataset(root / "matrix" / "data" / "door-open.zarr", episodes=3, length=20, n_points=64, task="door-open")
+    assert cli.main(["probe", *_args(root), "--", *TINY]) == 0
+    return root
+
+
+def test_the_probe_scores_the_validation_layouts(root):
+    rec = json.loads((root / "docs" / "door-open__flowpolicy__s0__tiny.json").read_text())
+    summary = json.loads((root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.validation.json").read_text())
+    eps = summary["episodes"]
+    assert [e["layout_seed"] for e in eps] == [layout_seed(0, 0, "validation"), layout_seed(1, 0, "validation")]
+    v = rec["validation"]
+    assert v["layout_stream"] == "validation" and v["episodes"] == 2
+    assert v["successes"] == sum(e["success"] for e in eps)
+    assert v["success_per_seed"] == {str(s): float(e["success"]) for s, e in zip((0, 1), eps)}
+    assert (rec["steps"], rec["batch_size"], rec["delta_t"], rec["method"]) == (4, 8, 0.05, "flowpolicy")
+    assert [h["step"] for h in rec["history"]] == [2, 4]
+    assert rec["commands"]["train"].endswith(" ".join(TINY)) and "--rollout-episodes" not in rec["commands"]["train"]
+    assert rec["commands"]["eval"].endswith("--layouts validation")
+
+
+def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, capsys):
+    ckpt = root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.pt"
+    before = ckpt.stat().st_mtime_ns
+    assert probe.main(_args(root) + ["--", *TINY]) == 0
+    assert ckpt.stat().st_mtime_ns == before
+    capsys.readouterr()
+    assert probe.main(_args(root) + ["--", *TINY[:-1], "0.1"]) == 2      # same name, another delta_t
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fp-bench probe: error: ") and "delta_t 0.05 != 0.1" in err and len(err.splitlines()) == 1
+    assert ckpt.stat().st_mtime_ns == before
+
+
+def test_list_prints_the_recorded_probes(root, capsys):
+    assert probe.main(["--list", "--docs", str(root / "docs")]) == 0
+    out = capsys.readouterr().out
+    assert "| door-open | flowpolicy | tiny | 4 | 8 | 0.001 | 0.05 |" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "door-open"], "--task and --name are required"),
+    (["--task", "door-open", "--name", "../x"], "bad probe name"),
+    (["--task", "door-open", "--name", "x", "--val-seeds", "a"], "bad seed list"),
+])
+def test_bad_arguments_are_one_line(tmp_path, argv, message, capsys):
+    assert probe.main(argv + ["--docs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
