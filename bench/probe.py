@@ -59,9 +59,10 @@ def _differences(header: dict, targs: argparse.Namespace) -> str:
     recorded = {"method": header.get("method"), "preset": cfg.get("preset"), "steps": prov.get("steps"),
                 "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
                 "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"),
-                "delta_t": cfg["consistency"]["delta_t"]}
+                "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"]}
     wanted = {"method": targs.method, "preset": targs.preset, "steps": targs.steps, "batch_size": targs.batch_size,
-              "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t}
+              "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t,
+              "target": targs.target}
     return ", ".join(f"{k} {recorded[k]} != {wanted[k]}" for k in wanted if recorded[k] != wanted[k])
 
 
@@ -96,6 +97,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
+        "target": cfg["consistency"]["target"],
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -126,6 +128,8 @@ def probe_lines(probes: list[dict]) -> list[str]:
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
         mse = f"{p['final_val_mse']:.4f}" if p.get("final_val_mse") is not None else "-"
         dt = f"{p['delta_t']:g}" if p["method"] == "flowpolicy" else "-"
+        if p["method"] == "flowpolicy" and p.get("target", "live") != "live":
+            dt += f", target {p['target']}"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

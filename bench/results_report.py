@@ -89,6 +89,15 @@ def _top5(rec: dict) -> str:
     return "-" if rec.get("protocol_top5") is None else f"{100 * rec['protocol_top5']:.1f}"
 
 
+def _speed_clause(results: dict[Run, dict]) -> str:
+    """The training speed the records show (runs shared the machine, so the range is wide)."""
+    rates = [rec["steps"] / rec["train_seconds"] for rec in results.values() if rec.get("train_seconds")]
+    if not rates:
+        return ""
+    return (f": the runs below trained at {min(rates):.2f}-{max(rates):.2f} steps/s, two or more side by side "
+            "on the 2 cores")
+
+
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert."""
     import numpy as np
@@ -202,9 +211,7 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud.",
            f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW at lr {s.lr:g} "
            f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
-           "The budget is sized for this 2-core CPU: a calibration run trained 2.3 FlowPolicy steps/s on the idle machine, so "
-           f"{s.steps} steps is ~{s.steps / 2.3 / 60:.0f} min idle; the wall times below are longer because the "
-           "machine was shared with other jobs.",
+           "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results) + ".",
            f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
            f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "
            "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
