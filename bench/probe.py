@@ -121,16 +121,16 @@ def load_probes(docs: Path) -> list[dict]:
 
 def probe_lines(probes: list[dict]) -> list[str]:
     """Markdown table of recorded probes, grouped by task."""
-    out = ["| task | method | probe | steps | batch | lr | delta_t | validation success % (per seed) | "
-           "held-out action MSE (last) | training time |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for p in sorted(probes, key=lambda p: (p["task"], p["method"], p["name"])):
+    out = ["| task | method | probe | train seed | steps | batch | lr | delta_t | validation success % (per env seed) | "
+           "held-out action MSE (last) | training time |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in sorted(probes, key=lambda p: (p["task"], p["method"], p["name"], p["train_seed"])):
         v = p["validation"]
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
         mse = f"{p['final_val_mse']:.4f}" if p.get("final_val_mse") is not None else "-"
         dt = f"{p['delta_t']:g}" if p["method"] == "flowpolicy" else "-"
         if p["method"] == "flowpolicy" and p.get("target", "live") != "live":
             dt += f", target {p['target']}"
-        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
+        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")
     return out

@@ -60,7 +60,7 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
 def test_list_prints_the_recorded_probes(root, capsys):
     assert probe.main(["--list", "--docs", str(root / "docs")]) == 0
     out = capsys.readouterr().out
-    assert "| door-open | flowpolicy | tiny | 4 | 8 | 0.001 | 0.05 |" in out
+    assert "| door-open | flowpolicy | tiny | 0 | 4 | 8 | 0.001 | 0.05 |" in out
 
 
 @pytest.mark.parametrize("argv, message", [
