@@ -46,9 +46,24 @@ class ProbeLayout:
         return self.docs / f"{run.key}__{self.name}.json"
 
 
+def override(base: list[str], extra: list[str]) -> list[str]:
+    """`base` argv with the options of `extra` put in: "--steps 4000" replaces base's "--steps 1000" in place,
+    options base lacks are appended, so the recorded command names each option once."""
+    out, rest, i = list(base), [], 0
+    while i < len(extra):
+        takes_value = i + 1 < len(extra) and not extra[i + 1].startswith("--")
+        j = out.index(extra[i]) if extra[i] in out else -1
+        if takes_value and 0 <= j < len(out) - 1 and not out[j + 1].startswith("--"):
+            out[j + 1] = extra[i + 1]
+        elif j < 0:
+            rest += extra[i:i + 1 + takes_value]
+        i += 1 + takes_value
+    return out + rest
+
+
 def probe_argvs(run: Run, s: Settings, lay: ProbeLayout, extra: list[str]) -> tuple[list[str], list[str]]:
-    """-> (fp-train argv, fp-eval argv). The extra fp-train arguments come last, so they win."""
-    train = train_argv(run, replace(s, rollout_episodes=0), lay) + extra
+    """-> (fp-train argv, fp-eval argv): the matrix's training command with the extra fp-train arguments."""
+    train = override(train_argv(run, replace(s, rollout_episodes=0), lay), extra)
     return train, eval_argv(run, s, lay) + ["--layouts", "validation"]
 
 

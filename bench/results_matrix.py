@@ -23,7 +23,8 @@ METHODS = ("flowpolicy", "ddim")
 # training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3
 # instead of the reference's 1e-4 cut the held-out MSE of FlowPolicy from 0.090 to 0.036 (5e-4: 0.044) and
 # of DDIM from 0.011 to 0.006. The reference's lr 1e-4 with 500 warm-up steps is made for ~45k steps; this
-# CPU budget is 1k.
+# CPU budget is 1k. Success on the validation layouts later showed this choice wrong (FINDINGS below): a next
+# matrix should be chosen with `fp-bench probe` over several training seeds.
 LR = 1e-3
 WARMUP = 200
 
@@ -121,6 +122,19 @@ FINDINGS: tuple[str, ...] = (
     "Neither matrix reaches the goal: both methods fail assembly and hammer at 10 demos and ~1k steps, and the "
     "FlowPolicy-vs-DDIM ranking flips on door-open and drawer-open between the two settings, so at this budget "
     "it says more about the optimizer settings than about the methods.",
+    "Scored on success on the validation layouts instead (`fp-bench probe`, 40 episodes per row of the probes "
+    "table), the reference lr 1e-4 for 1500 steps did better than this matrix's lr 1e-3 for 1000 steps on "
+    "door-open (FlowPolicy 100 vs 85, DDIM 100 vs 95) and drawer-open (62.5 vs 50, 90 vs 55), and no differently "
+    "on hammer (0 vs 5, 20 vs 25): the held-out-MSE choice of lr 1e-3 was wrong for success. Batch 16 x 4000 "
+    "steps, the same compute as batch 64 x 1000, halved the held-out MSE and left drawer-open success where it "
+    "was (FlowPolicy 50, DDIM 55).",
+    "Training seeds move a probe more than the settings did: FlowPolicy at lr 1e-4 with delta_t 0.1 reached 70% "
+    "on drawer-open with training seed 0 and 100% with seed 1 (at delta_t 0.01: 62.5% and 100%; DDIM at "
+    "lr 1e-4: 90% and 97.5%). So delta_t 0.1 or 0.25 (70, 72.5) against 0.01 (62.5) and the stop-gradient "
+    "target (55) are within seed noise, and none of the FlowPolicy settings made hammer work (0-12.5%). "
+    "FlowPolicy's drawer-open failures sit at the ends of the drawer's position range, on the demo layouts too "
+    "(8 of 10 at batch 16), which points at underfitting rather than at a gap between demo and new layouts. "
+    "Choosing settings needs several training seeds per probe at this budget.",
 )
 
 # What happened to a run that its JSON does not say; printed under the table.

@@ -41,7 +41,10 @@ def test_the_probe_scores_the_validation_layouts(root):
     assert v["success_per_seed"] == {str(s): float(e["success"]) for s, e in zip((0, 1), eps)}
     assert (rec["steps"], rec["batch_size"], rec["delta_t"], rec["method"]) == (4, 8, 0.05, "flowpolicy")
     assert [h["step"] for h in rec["history"]] == [2, 4]
-    assert rec["commands"]["train"].endswith(" ".join(TINY)) and "--rollout-episodes" not in rec["commands"]["train"]
+    train = rec["commands"]["train"].split()
+    for opt, value in zip(TINY[::2], TINY[1::2]):                 # each option once, with the probe's value
+        assert train.count(opt) == 1 and train[train.index(opt) + 1] == value
+    assert "--rollout-episodes" not in train
     assert rec["commands"]["eval"].endswith("--layouts validation")
 
 
@@ -55,6 +58,12 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     err = capsys.readouterr().err.strip()
     assert err.startswith("fp-bench probe: error: ") and "delta_t 0.05 != 0.1" in err and len(err.splitlines()) == 1
     assert ckpt.stat().st_mtime_ns == before
+
+
+def test_override_replaces_options_in_place_and_appends_new_ones():
+    base = ["--data", "d", "--steps", "1000", "--no-progress", "--resume"]
+    assert probe.override(base, ["--steps", "4000", "--delta-t", "0.1", "--resume", "--lr", "-1"]) == \
+        ["--data", "d", "--steps", "4000", "--no-progress", "--resume", "--delta-t", "0.1", "--lr", "-1"]
 
 
 def test_list_prints_the_recorded_probes(root, capsys):
