@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .results_matrix import METHODS, Run, Settings, collect_argv, eval_argv, shell, train_argv
-from .results_stages import (ResultsError, _per_seed_stats, _stage, _write_json, ensure_dataset, machine,
+from .results_stages import (ResultsError, ensure_dataset, machine, per_seed_stats, run_stage, write_json,
                              read_ckpt_header, sha256, training_history)
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
@@ -97,16 +97,16 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
     if header is None or header["provenance"].get("steps_done") != header["provenance"].get("steps"):
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         log(f"probe {lay.name}: train {run.label}")
-        _stage("fp-train", train_cli.main, train, log)
+        run_stage("fp-train", train_cli.main, train, log)
         header = read_ckpt_header(ckpt)
     if not out.exists() or out.stat().st_mtime < ckpt.stat().st_mtime:
         log(f"probe {lay.name}: {s.episodes} validation episodes x seeds {list(s.eval_seeds)}")
-        _stage("fp-eval", eval_cli.main, evaluate, log)
+        run_stage("fp-eval", eval_cli.main, evaluate, log)
     summary = json.loads(out.read_text())
     if summary.get("layout_stream") != "validation":
         raise ResultsError(f"{out}: not an evaluation on the validation layouts; delete it to rerun")
     prov, cfg = header["provenance"], header["config"]
-    mean, std = _per_seed_stats(summary["per_seed_success_rate"])
+    mean, std = per_seed_stats(summary["per_seed_success_rate"])
     history = training_history(ckpt)
     rec = {
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
@@ -126,7 +126,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
                                                        str(run.seed), "--name", lay.name, "--", *extra])},
         "machine": machine(), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    _write_json(lay.result(run), rec)
+    write_json(lay.result(run), rec)
     return rec
 
 

@@ -45,7 +45,7 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _stage(name: str, fn, argv: list[str], log) -> None:
+def run_stage(name: str, fn, argv: list[str], log) -> None:
     log(f"  $ {shell(name, argv)}")
     try:
         rc = fn(argv)
@@ -55,7 +55,7 @@ def _stage(name: str, fn, argv: list[str], log) -> None:
         raise ResultsError(f"{name} exited with status {rc} (command above)")
 
 
-def _per_seed_stats(per_seed: dict) -> tuple[float, float]:
+def per_seed_stats(per_seed: dict) -> tuple[float, float]:
     import numpy as np
     vals = np.array([v for v in per_seed.values() if v is not None], dtype=np.float64)
     return float(vals.mean()), float(vals.std())      # std over evaluation seeds (population, ddof=0)
@@ -66,7 +66,7 @@ def ensure_dataset(task: str, s: Settings, lay: Layout, log) -> None:
     if (lay.dataset(task) / "meta").exists() or (lay.dataset(task) / "zarr.json").exists():
         return
     log(f"collect {task}: {s.demos} demos + 1 held-out episode")
-    _stage("fp-collect", collect_cli.main, collect_argv(task, s, lay), log)
+    run_stage("fp-collect", collect_cli.main, collect_argv(task, s, lay), log)
 
 
 def read_ckpt_header(path: Path) -> dict:
@@ -93,7 +93,7 @@ def ensure_trained(run: Run, s: Settings, lay: Layout, log) -> dict:
     ensure_dataset(run.task, s, lay, log)
     log(f"train {run.label}: {s.preset}, {s.steps} steps, batch {s.batch_size}, {s.n_points} points")
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    _stage("fp-train", train_cli.main, train_argv(run, s, lay), log)
+    run_stage("fp-train", train_cli.main, train_argv(run, s, lay), log)
     return read_ckpt_header(ckpt)
 
 
@@ -112,7 +112,7 @@ def ensure_evaluated(run: Run, s: Settings, lay: Layout, log) -> dict:
     out = lay.eval_json(run)
     if not out.exists() or out.stat().st_mtime < lay.ckpt(run).stat().st_mtime:
         log(f"eval {run.label}: {s.episodes} episodes x seeds {list(s.eval_seeds)}")
-        _stage("fp-eval", eval_cli.main, eval_argv(run, s, lay), log)
+        run_stage("fp-eval", eval_cli.main, eval_argv(run, s, lay), log)
     return json.loads(out.read_text())
 
 
@@ -121,7 +121,7 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
     prov = header["provenance"]
     cfg = header["config"]
     nfe = cfg["ddim" if run.method == "ddim" else "consistency"]["num_inference_steps"]
-    mean, std = _per_seed_stats(summary["per_seed_success_rate"])
+    mean, std = per_seed_stats(summary["per_seed_success_rate"])
     history = training_history(ckpt)
     eps = summary["episodes"]
     if len(eps) != s.episodes * len(s.eval_seeds):
@@ -144,7 +144,7 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
                      "eval": shell("fp-eval", eval_argv(run, s, lay))},
         "settings": s.to_dict(), "machine": machine(),
     }
-    _write_json(lay.result(run), result)
+    write_json(lay.result(run), result)
     return result
 
 
@@ -163,15 +163,15 @@ def ensure_expert(task: str, s: Settings, lay: Layout, log) -> dict:
         argv = expert_argv(task, seed, s, lay)
         if not out.exists():
             log(f"expert {task} seed {seed}: {s.episodes} episodes")
-            _stage("python -m flowpolicy.sim_worker.expert_check", expert_check.main, argv, log)
+            run_stage("python -m flowpolicy.sim_worker.expert_check", expert_check.main, argv, log)
         summary = next(iter(json.loads(out.read_text()).values()))
         per_seed[str(seed)] = summary["per_seed_success_rate"][str(seed)]
         n += summary["n_episodes"]
         commands.append(shell("python -m flowpolicy.sim_worker.expert_check", argv))
-    mean, std = _per_seed_stats(per_seed)
+    mean, std = per_seed_stats(per_seed)
     rec = {"task": task, "method": "expert", "success_per_seed": per_seed, "success_mean": mean, "success_std": std,
            "episodes": n, "commands": {"eval": commands}, "settings": s.to_dict()}
-    _write_json(path, rec)
+    write_json(path, rec)
     return rec
 
 
@@ -187,14 +187,14 @@ def ensure_per_call(run: Run, s: Settings, lay: Layout, shipped: Path, log) -> d
     argv = per_call_eval_argv(run, s, lay, shipped)
     if not out.exists() or out.stat().st_mtime < shipped.stat().st_mtime:
         log(f"eval {run.label} with a per-call history (as served)")
-        _stage("fp-eval", eval_cli.main, argv, log)
+        run_stage("fp-eval", eval_cli.main, argv, log)
     summary = json.loads(out.read_text())
-    mean, std = _per_seed_stats(summary["per_seed_success_rate"])
+    mean, std = per_seed_stats(summary["per_seed_success_rate"])
     rec["per_call"] = {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean, "success_std": std,
                        "successes": sum(bool(e["success"]) for e in summary["episodes"]),
                        "episodes": len(summary["episodes"]), "command": shell("fp-eval", argv),
                        "ckpt": str(shipped), "shipped_sha256": sha256(shipped)}
-    _write_json(path, rec)
+    write_json(path, rec)
     return rec
 
 
@@ -288,7 +288,7 @@ class RunLock:
             self.held = False
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def write_json(path: Path, obj: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
