@@ -112,7 +112,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
-        "target": cfg["consistency"]["target"],
+        "target": cfg["consistency"]["target"], "crop": (header.get("obs_meta") or {}).get("crop"),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -134,10 +134,17 @@ def load_probes(docs: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(docs.glob("*__*__s*__*.json"))] if docs.is_dir() else []
 
 
+def _table_in_cloud(probe: dict) -> str:
+    """Whether the crop's floor is below the table top (z = 0); "-" where the dataset recorded no crop."""
+    crop = probe.get("crop")
+    return "-" if not crop else "yes" if crop[4] < 0 else "no"
+
+
 def probe_lines(probes: list[dict]) -> list[str]:
     """Markdown table of recorded probes, grouped by task."""
-    out = ["| task | method | probe | train seed | steps | batch | lr | delta_t | validation success % (per env seed) | "
-           "held-out action MSE (last) | training time |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| task | method | probe | table in cloud | train seed | steps | batch | lr | delta_t | "
+           "validation success % (per env seed) | held-out action MSE (last) | training time |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in sorted(probes, key=lambda p: (p["task"], p["method"], p["name"], p["train_seed"])):
         v = p["validation"]
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
@@ -145,7 +152,7 @@ def probe_lines(probes: list[dict]) -> list[str]:
         dt = f"{p['delta_t']:g}" if p["method"] == "flowpolicy" else "-"
         if p["method"] == "flowpolicy" and p.get("target", "live") != "live":
             dt += f", target {p['target']}"
-        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
+        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")
     return out

@@ -31,10 +31,12 @@ def make_tiny_checkpoint(path: str | Path, *, task: str = "door-open", seed: int
 
 
 def make_toy_dataset(path: str | Path, *, episodes: int = 4, length: int = 30, n_points: int = 64,
-                     state_dim: int = 9, action_dim: int = 4, seed: int = 0, task: str = "toy") -> Path:
-    """Episodes whose action is a smooth function of the state, so that a policy can learn it."""
+                     state_dim: int = 9, action_dim: int = 4, seed: int = 0, task: str = "toy",
+                     observation: dict | None = None) -> Path:
+    """Episodes whose action is a smooth function of the state, so that a policy can learn it;
+    `observation`: the pipeline settings to record (what fp-collect writes), none by default."""
     rng = np.random.default_rng(seed)
-    w = DatasetWriter(path, {"task": task})
+    w = DatasetWriter(path, {"task": task, **({"observation": observation} if observation else {})})
     for _ in range(episodes):
         state = np.cumsum(rng.normal(0, 0.05, (length, state_dim)), axis=0).astype(np.float32)
         action = np.tanh(state[:, :action_dim] * 3).astype(np.float32)

@@ -9,6 +9,7 @@ import json
 import pytest
 
 from flowpolicy.bench import cli, probe
+from flowpolicy.sim_worker.observation import ObsConfig
 from flowpolicy.sim_worker.seeding import layout_seed
 from tests.helpers import make_toy_dataset
 
@@ -25,7 +26,8 @@ def _args(root, name="tiny", *extra):
 def root(tmp_path_factory):
     root = tmp_path_factory.mktemp("probe")
     # stands in for the matrix's collected demos: the door-open pipeline's metadata, random frames
-    make_toy_dataset(root / "matrix" / "data" / "door-open.zarr", episodes=3, length=20, n_points=64, task="door-open")
+    make_toy_dataset(root / "matrix" / "data" / "door-open.zarr", episodes=3, length=20, n_points=64, task="door-open",
+                     observation=ObsConfig.for_task("door-open", n_points=64).to_dict())
     assert cli.main(["probe", *_args(root), "--", *TINY]) == 0
     return root
 
@@ -40,6 +42,7 @@ def test_the_probe_scores_the_validation_layouts(root):
     assert v["successes"] == sum(e["success"] for e in eps)
     assert v["success_per_seed"] == {str(s): float(e["success"]) for s, e in zip((0, 1), eps)}
     assert (rec["steps"], rec["batch_size"], rec["delta_t"], rec["method"]) == (4, 8, 0.05, "flowpolicy")
+    assert rec["crop"] == list(ObsConfig.for_task("door-open").crop)     # the dataset's, via the checkpoint
     assert [h["step"] for h in rec["history"]] == [2, 4]
     train = rec["commands"]["train"].split()
     for opt, value in zip(TINY[::2], TINY[1::2]):                 # each option once, with the probe's value
@@ -69,7 +72,7 @@ def test_override_replaces_options_in_place_and_appends_new_ones():
 def test_list_prints_the_recorded_probes(root, capsys):
     assert probe.main(["--list", "--docs", str(root / "docs")]) == 0
     out = capsys.readouterr().out
-    assert "| door-open | flowpolicy | tiny | 0 | 4 | 8 | 0.001 | 0.05 |" in out
+    assert "| door-open | flowpolicy | tiny | no | 0 | 4 | 8 | 0.001 | 0.05 |" in out    # the table plane is cropped
 
 
 @pytest.mark.parametrize("argv, message", [

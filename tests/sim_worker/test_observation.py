@@ -23,9 +23,14 @@ def push():
 def test_metaworld_table_at_z0_and_the_puck_where_metaworld_puts_it(push):
     env, pipe = push
     depth = pipe.camera.depth()
-    cloud = crop(pipe.camera.world_points(depth), pipe.config.crop)
-    low = cloud[cloud[:, 2] < 0.03]
+    whole = pipe.camera.world_points(depth)
+    x0, x1, y0, y1, z0, _ = pipe.config.crop
+    over_table = whole[(whole[:, 0] > x0) & (whole[:, 0] < x1) & (whole[:, 1] > y0) & (whole[:, 1] < y1)]
+    low = over_table[np.abs(over_table[:, 2]) < 0.03]
     assert abs(np.median(low[:, 2])) < 0.01               # the table top is the plane z = 0
+    cloud = crop(whole, pipe.config.crop)
+    assert z0 > 0.002 and cloud[:, 2].min() > z0           # the crop drops the table plane ...
+    assert len(cloud) < 0.6 * len(over_table)             # ... which is most of what the camera sees there
     puck = env.env._get_pos_objects()[:3]                 # metaworld's own object position (its centre)
     near = cloud[(np.linalg.norm(cloud[:, :2] - puck[:2], axis=1) < 0.06) & (cloud[:, 2] > 0.005) & (cloud[:, 2] < 0.06)]
     assert len(near) > 20                                 # the puck's visible surface ...
