@@ -23,8 +23,9 @@ METHODS = ("flowpolicy", "ddim")
 # training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3
 # instead of the reference's 1e-4 cut the held-out MSE of FlowPolicy from 0.090 to 0.036 (5e-4: 0.044) and
 # of DDIM from 0.011 to 0.006. The reference's lr 1e-4 with 500 warm-up steps is made for ~45k steps; this
-# CPU budget is 1k. Success on the validation layouts later showed this choice wrong (FINDINGS below): a next
-# matrix should be chosen with `fp-bench probe` over several training seeds.
+# CPU budget is 1k. Success on the validation layouts later showed this choice wrong (ARCHIVES below); the
+# matrix keeps it so that it differs from the table-kept matrix in the crop alone, the change its probe
+# (hammer, crop5mm) was made at. A next matrix should be chosen with `fp-bench probe` over several seeds.
 LR = 1e-3
 WARMUP = 200
 
@@ -101,9 +102,19 @@ SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-
 # Earlier matrices kept for comparison: folder under the docs folder -> (title, what differed and what it
 # showed). The report shows their summary tables below the current one.
 ARCHIVES: dict[str, tuple[str, str]] = {
+    "table-kept": ("the table plane kept in the clouds", (
+        "The same settings, data seeds, network, budget and evaluation episodes as the matrix above, but the "
+        "datasets were collected with the crop's floor at z = -0.01, below the table top, so that 55-65% of the "
+        "512 sampled points lay on the table plane. What it showed: its lr 1e-3 had been chosen on held-out "
+        "action MSE and was wrong for success (on the validation layouts lr 1e-4 for 1500 steps did better on "
+        "door-open and drawer-open for both methods); training seeds moved a validation probe by up to 37 "
+        "points (drawer-open FlowPolicy 62.5 -> 100), more than delta_t 0.1 / 0.25 or the stop-gradient target "
+        "did; both methods failed assembly and hammer; FlowPolicy's drawer-open failures sat at the ends of the "
+        "drawer's position range, on the demo layouts too.")),
     "lr1e-4": ("the reference learning rate (lr 1e-4)", (
         "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
-        "rollouts; otherwise the same data, network, batch and evaluation episodes. Its recorded episodes showed "
+        "rollouts; otherwise the same data as the table-kept matrix (the table plane in the clouds), network, "
+        "batch and evaluation episodes. Its recorded episodes showed "
         "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
         "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
         "FlowPolicy with twice the budget (3000 steps, `docs/results/diagnostics/`) reached 5.0%. Its door-open DDIM "
@@ -111,31 +122,7 @@ ARCHIVES: dict[str, tuple[str, str]] = {
 }
 
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
-FINDINGS: tuple[str, ...] = (
-    "The learning rate was chosen on held-out action MSE, and that choice did not carry over to closed-loop "
-    "success: against the earlier lr 1e-4 / 1500-step matrix (below), FlowPolicy's final held-out MSE fell 2-3x "
-    "on every task (door-open 0.063 -> 0.023, drawer-open 0.039 -> 0.018, hammer 0.046 -> 0.022) while its success "
-    "moved within seed noise, and DDIM's held-out MSE stayed where it was (drawer-open 0.0063 -> 0.0058) while "
-    "its success fell on door-open and drawer-open. One held-out demo episode's one-step MSE is a poor proxy for "
-    "success at this budget; the two matrices also differ in steps and warm-up, so the DDIM drop is not the "
-    "learning rate's alone.",
-    "Neither matrix reaches the goal: both methods fail assembly and hammer at 10 demos and ~1k steps, and the "
-    "FlowPolicy-vs-DDIM ranking flips on door-open and drawer-open between the two settings, so at this budget "
-    "it says more about the optimizer settings than about the methods.",
-    "Scored on success on the validation layouts instead (`fp-bench probe`, 40 episodes per row of the probes "
-    "table), the reference lr 1e-4 for 1500 steps did better than this matrix's lr 1e-3 for 1000 steps on "
-    "door-open (FlowPolicy 100 vs 85, DDIM 100 vs 95) and drawer-open (62.5 vs 50, 90 vs 55), and no differently "
-    "on hammer (0 vs 5, 20 vs 25): the held-out-MSE choice of lr 1e-3 was wrong for success. Batch 16 x 4000 "
-    "steps, the same compute as batch 64 x 1000, halved the held-out MSE and left drawer-open success where it "
-    "was (FlowPolicy 50, DDIM 55).",
-    "Training seeds move a probe more than the settings did: FlowPolicy at lr 1e-4 with delta_t 0.1 reached 70% "
-    "on drawer-open with training seed 0 and 100% with seed 1 (at delta_t 0.01: 62.5% and 100%; DDIM at "
-    "lr 1e-4: 90% and 97.5%). So delta_t 0.1 or 0.25 (70, 72.5) against 0.01 (62.5) and the stop-gradient "
-    "target (55) are within seed noise, and none of the FlowPolicy settings made hammer work (0-12.5%). "
-    "FlowPolicy's drawer-open failures sit at the ends of the drawer's position range, on the demo layouts too "
-    "(8 of 10 at batch 16), which points at underfitting rather than at a gap between demo and new layouts. "
-    "Choosing settings needs several training seeds per probe at this budget.",
-)
+FINDINGS: tuple[str, ...] = ()
 
 # What happened to a run that its JSON does not say; printed under the table.
 NOTES: dict[Run, str] = {}

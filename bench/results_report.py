@@ -89,6 +89,16 @@ def _top5(rec: dict) -> str:
     return "-" if rec.get("protocol_top5") is None else f"{100 * rec['protocol_top5']:.1f}"
 
 
+def _crop_clause(results: dict[Run, dict]) -> str:
+    """The workspace crop the runs' datasets were collected with, when they all share one."""
+    crops = {tuple(rec["crop"]) for rec in results.values() if rec.get("crop")}
+    if len(crops) != 1 or any(not rec.get("crop") for rec in results.values()):
+        return ""
+    x0, x1, y0, y1, z0, z1 = next(iter(crops))
+    return (f", cropped to the world-frame box x ({x0:g}, {x1:g}), y ({y0:g}, {y1:g}), z ({z0:g}, {z1:g}) m: the table "
+            f"plane (z = 0) {'dropped' if z0 > 0 else 'kept'}")
+
+
 def _speed_clause(results: dict[Run, dict]) -> str:
     """The training speed the records show (runs shared the machine, so the range is wide)."""
     rates = [rec["steps"] / rec["train_seconds"] for rec in results.values() if rec.get("train_seconds")]
@@ -208,7 +218,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            "Rebuilt by `fp-bench results` from `docs/results/*.json`.", "",
            "## Protocol", "",
            f"- Data: {s.demos} scripted-expert demos per task (`fp-collect`, demo layout stream, seed {s.demo_seed}), "
-           f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud.",
+           f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud"
+           + _crop_clause(results) + ".",
            f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW at lr {s.lr:g} "
            f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
            "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results) + ".",

@@ -12,6 +12,7 @@ import pytest
 
 from flowpolicy.bench import results
 from flowpolicy.bench.results_matrix import DECLARED, Run, parse_run
+from flowpolicy.sim_worker.observation import ObsConfig
 
 TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
         "--max-steps", "100", "--eval-every", "5", "--threads", "1", "--rollout-episodes", "1"]
@@ -50,6 +51,7 @@ def test_result_json_matches_the_env_episodes(pipeline):
     assert set(rates) <= {0.0, 1.0} and rec["protocol_top5"] == pytest.approx(sum(rates) / len(rates))
     assert "--rollout-episodes 1 --rollout-max-steps 100" in rec["commands"]["train"]
     assert rec["commands"]["train"].startswith("fp-train --data ") and "--preset tiny" in rec["commands"]["train"]
+    assert rec["crop"] == list(ObsConfig.for_task("door-open").crop)      # the collected dataset's, via the checkpoint
 
 
 def test_expert_runs_the_same_episodes(pipeline):
@@ -66,6 +68,7 @@ def test_report_lists_rows_pending_runs_and_plot(pipeline):
     text = (pipeline / "RESULTS.md").read_text()
     assert "| door-open | FlowPolicy (one-step) | 0 | 1 |" in text
     assert "| door-open | scripted expert |" in text
+    assert "cropped to the world-frame box x (-0.6, 0.6), y (0.3, 1), z (0.005, 0.6) m: the table plane (z = 0) dropped" in text
     pending = [r for r in DECLARED if r != parse_run(RUN)]
     for r in pending:
         assert f"`fp-bench results --runs {r.label}`" in text
