@@ -75,3 +75,16 @@ def test_all_quick_writes_every_figure(tmp_path):
         assert {"step_ms", "render_ms", "cloud_ms", "crop_ms", "fps_ms", "total_ms"} <= set(stages)
         assert stages["total_ms"] >= stages["render_ms"] > 0
     assert r["train"]["runs"][0]["steps_per_s"] > 0
+
+
+def test_a_reader_that_goes_away_ends_the_command_without_a_traceback():
+    """`fp-bench probe --list | head`: the write into a closed pipe raises BrokenPipeError."""
+    import subprocess
+    import sys
+    code = ("import sys; from flowpolicy.bench import cli, probe\n"
+            "def listing(argv):\n"
+            "    raise BrokenPipeError(32, 'Broken pipe')\n"
+            "probe.main = listing\n"
+            "sys.exit(cli.main(['probe', '--list']))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
