@@ -129,7 +129,8 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
     result = {
         "task": run.task, "method": run.method, "train_seed": run.seed, "preset": s.preset, "nfe": nfe,
         "steps": prov["steps_done"], "batch_size": s.batch_size, "n_points": s.n_points,
-        "crop": (header.get("obs_meta") or {}).get("crop"), "demos": prov.get("train_episodes"), "train_seconds": prov["train_seconds"],
+        "crop": (header.get("obs_meta") or {}).get("crop"),
+        "demos": prov.get("train_episodes"), "train_seconds": prov["train_seconds"],
         "success_per_seed": summary["per_seed_success_rate"], "success_mean": mean, "success_std": std,
         "successes": sum(bool(e["success"]) for e in eps), "episodes": len(eps),
         "eval_seeds": list(s.eval_seeds), "layout_stream": summary["layout_stream"],
