@@ -110,10 +110,13 @@ ARCHIVES: dict[str, tuple[str, str]] = {
         "door-open and drawer-open for both methods); training seeds moved a validation probe by up to 37 "
         "points (drawer-open FlowPolicy 62.5 -> 100), more than delta_t 0.1 / 0.25 or the stop-gradient target "
         "did; both methods failed assembly and hammer; FlowPolicy's drawer-open failures sat at the ends of the "
-        "drawer's position range, on the demo layouts too.")),
+        "drawer's position range, on the demo layouts too. Its recorded fp-collect commands (and those of the "
+        "probes marked \"table in cloud\") predate the crop change: they reproduce its data with "
+        "`--crop=-0.6,0.6,0.3,1.0,-0.01,0.6` added.")),
     "lr1e-4": ("the reference learning rate (lr 1e-4)", (
         "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
-        "rollouts; otherwise the same data as the table-kept matrix (the table plane in the clouds), network, "
+        "rollouts; otherwise the same data as the table-kept matrix (the table plane in the clouds; the same "
+        "`--crop` reproduces it), network, "
         "batch and evaluation episodes. Its recorded episodes showed "
         "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
         "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
