@@ -127,12 +127,13 @@ ARCHIVES: dict[str, tuple[str, str]] = {
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
 FINDINGS: tuple[str, ...] = (
     "Dropping the table plane from the clouds, the one change against the table-kept matrix (below), raised the "
-    "mean success of FlowPolicy from 49.8% to 59.0% and of DDIM from 50.4% to 79.7%, most on hammer (FlowPolicy "
+    "mean success of FlowPolicy from 49.8% to 59.4% and of DDIM from 50.4% to 80.0%, most on hammer (FlowPolicy "
     "0 -> 31.7, DDIM 11.7 -> 70.0), as the validation probe that chose it had shown (hammer 5 -> 40 and 25 -> 70). "
     "With the table kept, 55-65% of the 512 sampled points described the table plane, which never changes; "
     "without it the objects and the gripper get all of them.",
     "At 1000 steps DDIM-10 is ahead of one-step FlowPolicy on assembly, drawer-open and hammer (33.3 / 98.3 / "
-    "70.0 against 16.7 / 55.0 / 31.7) and level with it on door-open and button-press-wall. FlowPolicy's "
+    "70.0 against 16.7 / 55.0 / 31.7) and level with it on door-open (98.3 +- 1.4 vs 97.2 +- 1.6 over three "
+    "training seeds) and button-press-wall. FlowPolicy's "
     "held-out action MSE is 2.3-4.7x DDIM's on every task (drawer-open 0.018 vs 0.0054, hammer 0.018 vs 0.0077, "
     "assembly 0.014 vs 0.0037), its in-training rollouts trailed DDIM's from the first evaluation points "
     "(drawer-open 0.5-0.7 throughout, DDIM 1.0 from step 500), and on hammer both were still rising at step "
@@ -140,7 +141,8 @@ FINDINGS: tuple[str, ...] = (
     "consistency model fits the demos more slowly than the denoising one; the paper's parity with DP3 was "
     "measured after ~3000 epochs on a GPU. FlowPolicy answers in 6.5-10 ms per call against DDIM's 32 ms "
     "(p50, 1 thread).",
-    "One training seed per task leaves gaps of up to ~35 points in doubt: on the validation layouts drawer-open "
+    "One training seed per task but door-open (three seeds: 95.0-98.3 for FlowPolicy, 96.7-100 for DDIM) leaves "
+    "gaps of up to ~35 points in doubt: on the validation layouts drawer-open "
     "FlowPolicy went from 62.5% to 100% between training seeds 0 and 1 (table-kept probes). Assembly stays the "
     "weakest task for both methods.",
 )
