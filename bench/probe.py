@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from flowpolicy.sim_worker.tasks import keeps_table
+
 from .results_matrix import METHODS, Run, Settings, collect_argv, eval_argv, shell, train_argv
 from .results_stages import (ResultsError, ensure_dataset, machine, per_seed_stats, run_stage, write_json,
                              read_ckpt_header, sha256, training_history)
@@ -137,7 +139,7 @@ def load_probes(docs: Path) -> list[dict]:
 def _table_in_cloud(probe: dict) -> str:
     """Whether the crop's floor is below the table top (z = 0); "-" where the dataset recorded no crop."""
     crop = probe.get("crop")
-    return "-" if not crop else "yes" if crop[4] < 0 else "no"
+    return "-" if not crop else "yes" if keeps_table(crop) else "no"
 
 
 def probe_lines(probes: list[dict]) -> list[str]:

@@ -11,6 +11,8 @@ import os
 from dataclasses import fields
 from pathlib import Path
 
+from flowpolicy.sim_worker.tasks import keeps_table
+
 from .probe import load_probes, probe_lines
 from .results_matrix import ARCHIVES, FINDINGS, NOTES, Layout, Run, Settings
 
@@ -96,7 +98,7 @@ def _crop_clause(results: dict[Run, dict]) -> str:
         return ""
     x0, x1, y0, y1, z0, z1 = next(iter(crops))
     return (f", cropped to the world-frame box x ({x0:g}, {x1:g}), y ({y0:g}, {y1:g}), z ({z0:g}, {z1:g}) m: the table "
-            f"plane (z = 0) {'dropped' if z0 > 0 else 'kept'}")
+            f"plane (z = 0) {'kept' if keeps_table((x0, x1, y0, y1, z0, z1)) else 'dropped'}")
 
 
 def _speed_clause(results: dict[Run, dict]) -> str:

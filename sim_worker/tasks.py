@@ -56,9 +56,15 @@ class Family:
 # table plane's points lie within z (-0.005, 0.002) and would otherwise take over half of the sampled points.
 METAWORLD = Family("metaworld", 200, "corner2", (0.6, 0.295, 0.8), 128,
                    (-0.6, 0.6, 0.3, 1.0, 0.005, 0.6), 1024)
+
 # Adroit: the camera that sees the whole table (and the door frame) at 84x84, 300 steps (DP3's
 # evaluation length); the crop keeps the table top and everything above it up to 0.8 m.
 ADROIT = Family("adroit", 300, "vil_camera", None, 84, (-0.5, 0.5, -0.5, 0.6, -0.01, 0.8), 512)
+
+
+def keeps_table(crop: Bounds) -> bool:
+    """Whether a Metaworld world-frame crop keeps the table plane (its floor below the table top, z = 0)."""
+    return crop[4] < 0
 
 
 @dataclass(frozen=True)
