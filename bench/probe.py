@@ -22,7 +22,7 @@ from flowpolicy.sim_worker.tasks import keeps_table
 
 from .results_matrix import METHODS, Run, Settings, collect_argv, eval_argv, shell, train_argv
 from .results_stages import (ResultsError, ensure_dataset, machine, per_seed_stats, run_stage, write_json,
-                             read_ckpt_header, sha256, training_history)
+                             read_ckpt_header, recorded_crop, sha256, training_history)
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
@@ -114,7 +114,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
-        "target": cfg["consistency"]["target"], "crop": (header.get("obs_meta") or {}).get("crop"),
+        "target": cfg["consistency"]["target"], "crop": recorded_crop(header),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,

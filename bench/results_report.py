@@ -93,12 +93,13 @@ def _top5(rec: dict) -> str:
 
 def _crop_clause(results: dict[Run, dict]) -> str:
     """The workspace crop the runs' datasets were collected with, when they all share one."""
-    crops = {tuple(rec["crop"]) for rec in results.values() if rec.get("crop")}
-    if len(crops) != 1 or any(not rec.get("crop") for rec in results.values()):
+    crops = {tuple(rec["crop"]) if rec.get("crop") else None for rec in results.values()}
+    if len(crops) != 1 or None in crops:
         return ""
-    x0, x1, y0, y1, z0, z1 = next(iter(crops))
+    crop = crops.pop()
+    x0, x1, y0, y1, z0, z1 = crop
     return (f", cropped to the world-frame box x ({x0:g}, {x1:g}), y ({y0:g}, {y1:g}), z ({z0:g}, {z1:g}) m: the table "
-            f"plane (z = 0) {'kept' if keeps_table((x0, x1, y0, y1, z0, z1)) else 'dropped'}")
+            f"plane (z = 0) {'kept' if keeps_table(crop) else 'dropped'}")
 
 
 def _speed_clause(results: dict[Run, dict]) -> str:

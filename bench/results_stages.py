@@ -75,6 +75,11 @@ def read_ckpt_header(path: Path) -> dict:
     return header
 
 
+def recorded_crop(header: dict) -> list[float] | None:
+    """The workspace crop of the dataset a checkpoint was trained on (its observation settings)."""
+    return (header.get("obs_meta") or {}).get("crop")
+
+
 def ensure_trained(run: Run, s: Settings, lay: Layout, log) -> dict:
     """Trains (or resumes) until the checkpoint holds `s.steps` steps; -> its header."""
     from flowpolicy.policy import train_cli
@@ -129,7 +134,7 @@ def record_run(run: Run, s: Settings, lay: Layout, header: dict, summary: dict) 
     result = {
         "task": run.task, "method": run.method, "train_seed": run.seed, "preset": s.preset, "nfe": nfe,
         "steps": prov["steps_done"], "batch_size": s.batch_size, "n_points": s.n_points,
-        "crop": (header.get("obs_meta") or {}).get("crop"),
+        "crop": recorded_crop(header),
         "demos": prov.get("train_episodes"), "train_seconds": prov["train_seconds"],
         "success_per_seed": summary["per_seed_success_rate"], "success_mean": mean, "success_std": std,
         "successes": sum(bool(e["success"]) for e in eps), "episodes": len(eps),
