@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eval-every", type=int); g.add_argument("--threads", type=int); g.add_argument("--lr", type=float)
     g.add_argument("--warmup", type=int)
     g.add_argument("--rollout-episodes", type=int, help="in-training simulator episodes per eval point (0: none)")
+    g.add_argument("--delta-t", type=float, help="FlowPolicy's consistency time gap")
     return p
 
 
@@ -87,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         s = with_overrides(Settings(), preset=args.preset, steps=args.steps, batch_size=args.batch_size,
                            n_points=args.n_points, demos=args.demos, episodes=args.episodes, eval_seeds=seeds,
                            max_steps=args.max_steps, eval_every=args.eval_every, threads=args.threads,
-                           lr=args.lr, warmup=args.warmup, rollout_episodes=args.rollout_episodes)
+                           lr=args.lr, warmup=args.warmup, rollout_episodes=args.rollout_episodes,
+                           delta_t=args.delta_t)
         lay = Layout(Path(args.work), Path(args.docs), Path(args.report))
         runs = list(dict.fromkeys(args.runs or DECLARED))
         ships = _ships(args)

@@ -23,11 +23,20 @@ METHODS = ("flowpolicy", "ddim")
 # training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3
 # instead of the reference's 1e-4 cut the held-out MSE of FlowPolicy from 0.090 to 0.036 (5e-4: 0.044) and
 # of DDIM from 0.011 to 0.006. The reference's lr 1e-4 with 500 warm-up steps is made for ~45k steps; this
-# CPU budget is 1k. Success on the validation layouts later showed this choice wrong (ARCHIVES below); the
-# matrix keeps it so that it differs from the table-kept matrix in the crop alone, the change its probe
-# (hammer, crop5mm) was made at. A next matrix should be chosen with `fp-bench probe` over several seeds.
+# CPU budget is 1k. Success on the validation layouts later showed this choice wrong on table-kept clouds
+# (ARCHIVES below); the matrix keeps it so that each matrix differs from the one before it in one setting, the
+# one its probes were made at: the crop (hammer, crop5mm), then delta_t (hammer and drawer-open, dt0.25).
 LR = 1e-3
 WARMUP = 200
+
+# FlowPolicy's consistency time gap (r = min(t + delta_t, 1)). Only pairs whose r reaches 1 are tied to the
+# data itself (f_r = x_1); with the reference's 1e-2 that is 1% of the samples, and the rest of the second
+# segment, then the first, learn it by consistency propagated back in ~50 hops of 0.01, slowly at this budget.
+# Chosen on the validation layouts (`fp-bench probe`, table-free clouds, the matrix's other settings, training
+# seed 0, 40 episodes): hammer 0.01 -> 40%, 0.25 -> 65%, 0.5 -> 22.5% (the whole second segment is then plain
+# regression, but the first segment learns only from the second's extrapolated predictions);
+# drawer-open 0.01 -> 52.5%, 0.25 -> 85%. DDIM has no consistency pairs and ignores it.
+DELTA_T = 0.25
 
 
 @dataclass(frozen=True)
@@ -47,6 +56,7 @@ class Settings:
     lr: float = LR
     warmup: int = WARMUP
     rollout_episodes: int = 10       # simulator episodes at each eval point (the paper's top-5 figure); 0: none
+    delta_t: float = DELTA_T         # FlowPolicy's consistency time gap (DDIM ignores it)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "n_points", "demos", "episodes", "eval_every", "threads"):
@@ -57,6 +67,8 @@ class Settings:
                              f"{self.rollout_episodes}")
         if not self.eval_seeds:
             raise ValueError("eval_seeds must not be empty")
+        if not 0 < self.delta_t < 1:
+            raise ValueError(f"delta_t must be in (0, 1), got {self.delta_t}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -102,9 +114,18 @@ SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-
 # Earlier matrices kept for comparison: folder under the docs folder -> (title, what differed and what it
 # showed). The report shows their summary tables below the current one.
 ARCHIVES: dict[str, tuple[str, str]] = {
+    "dt0.01": ("FlowPolicy at the reference's delta_t 0.01", (
+        "The same data (table-free clouds), network, budget and evaluation episodes as the matrix above, with "
+        "FlowPolicy trained at the reference's consistency time gap, delta_t 0.01; its DDIM and expert rows are "
+        "the same runs as above (copies). What it showed: dropping the table plane from the clouds (against the "
+        "table-kept matrix below) raised the mean success of FlowPolicy from 49.8% to 59.4% and of DDIM from 50.4% "
+        "to 80.0%; DDIM-10 then led on assembly, drawer-open and hammer (33.3 / 98.3 / 70.0 against 16.7 / 55.0 / "
+        "31.7), FlowPolicy's held-out action MSE was 2.3-4.7x DDIM's on every task and its in-training rollouts "
+        "trailed DDIM's from the first evaluation points. Its checkpoints were trained before delta_t was a "
+        "matrix setting: their recorded fp-train commands carry no `--delta-t` (fp-train's default, 0.01).")),
     "table-kept": ("the table plane kept in the clouds", (
-        "The same settings, data seeds, network, budget and evaluation episodes as the matrix above, but the "
-        "datasets were collected with the crop's floor at z = -0.01, below the table top, so that 55-65% of the "
+        "The same settings, data seeds, network, budget and evaluation episodes as the delta_t 0.01 matrix above, "
+        "but the datasets were collected with the crop's floor at z = -0.01, below the table top, so that 55-65% of the "
         "512 sampled points lay on the table plane. What it showed: its lr 1e-3 had been chosen on held-out "
         "action MSE and was wrong for success (on the validation layouts lr 1e-4 for 1500 steps did better on "
         "door-open and drawer-open for both methods); training seeds moved a validation probe by up to 37 "
@@ -208,7 +229,7 @@ def train_argv(run: Run, s: Settings, lay: Layout) -> list[str]:
             "--seed", str(run.seed), "--n-points", str(s.n_points), "--val-episodes", "1",
             "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--lr", f"{s.lr:g}",
             "--warmup", str(s.warmup), "--no-progress",
-            "--resume", *rollout_argv(s)]
+            "--resume", *rollout_argv(s), *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else [])]
 
 
 def rollout_argv(s: Settings) -> list[str]:

@@ -11,6 +11,7 @@ import os
 from dataclasses import fields
 from pathlib import Path
 
+from flowpolicy.policy.config import ConsistencyConfig
 from flowpolicy.sim_worker.tasks import keeps_table
 
 from .probe import load_probes, probe_lines
@@ -209,7 +210,8 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
 def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None) -> Path:
     results, experts = load_results(lay.docs)
     if results:                     # describe the protocol the records were made with, not today's defaults
-        rec_s = next(iter(results.values()))["settings"]
+        # records made before delta_t was a matrix setting trained with the reference's
+        rec_s = {"delta_t": ConsistencyConfig.delta_t, **next(iter(results.values()))["settings"]}
         known = {f.name for f in fields(Settings)}
         s = Settings(**{k: (tuple(v) if k == "eval_seeds" else v) for k, v in rec_s.items() if k in known})
     png = lay.report.with_name("results_learning_curves.png")
@@ -225,6 +227,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            + _crop_clause(results) + ".",
            f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW at lr {s.lr:g} "
            f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
+           f"FlowPolicy's consistency pairs are delta_t {s.delta_t:g} apart in time (the reference's: "
+           f"{ConsistencyConfig.delta_t:g}). "
            "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results) + ".",
            f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
            f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "

@@ -88,11 +88,12 @@ def ensure_trained(run: Run, s: Settings, lay: Layout, log) -> dict:
         header = read_ckpt_header(ckpt)
         prov = header.get("provenance", {})
         tc = prov.get("train", {})
+        delta_t = header["config"]["consistency"]["delta_t"] if run.method == "flowpolicy" else s.delta_t
         if (prov.get("steps") != s.steps or header.get("method") != run.method or prov.get("seed") != run.seed
-                or tc.get("lr") != s.lr or tc.get("warmup_steps") != min(s.warmup, s.steps)):
+                or tc.get("lr") != s.lr or tc.get("warmup_steps") != min(s.warmup, s.steps) or delta_t != s.delta_t):
             raise ResultsError(f"{ckpt}: trained with other settings (steps {prov.get('steps')}, method "
                                f"{header.get('method')}, seed {prov.get('seed')}, lr {tc.get('lr')}, warm-up "
-                               f"{tc.get('warmup_steps')}); move it away to retrain")
+                               f"{tc.get('warmup_steps')}, delta_t {delta_t}); move it away to retrain")
         if prov.get("steps_done") == s.steps:
             return header
     ensure_dataset(run.task, s, lay, log)

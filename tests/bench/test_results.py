@@ -11,7 +11,7 @@ import os
 import pytest
 
 from flowpolicy.bench import results
-from flowpolicy.bench.results_matrix import DECLARED, Run, parse_run
+from flowpolicy.bench.results_matrix import DECLARED, DELTA_T, Layout, Run, Settings, parse_run, train_argv
 from flowpolicy.sim_worker.observation import ObsConfig
 
 TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
@@ -50,6 +50,7 @@ def test_result_json_matches_the_env_episodes(pipeline):
     rates = [h["success"] for h in rec["history"]]
     assert set(rates) <= {0.0, 1.0} and rec["protocol_top5"] == pytest.approx(sum(rates) / len(rates))
     assert "--rollout-episodes 1 --rollout-max-steps 100" in rec["commands"]["train"]
+    assert rec["commands"]["train"].endswith(f"--delta-t {DELTA_T:g}") and rec["settings"]["delta_t"] == DELTA_T
     assert rec["commands"]["train"].startswith("fp-train --data ") and "--preset tiny" in rec["commands"]["train"]
     assert rec["crop"] == list(ObsConfig.for_task("door-open").crop)      # the collected dataset's, via the checkpoint
 
@@ -68,6 +69,7 @@ def test_report_lists_rows_pending_runs_and_plot(pipeline):
     text = (pipeline / "RESULTS.md").read_text()
     assert "| door-open | FlowPolicy (one-step) | 0 | 1 |" in text
     assert "| door-open | scripted expert |" in text
+    assert f"FlowPolicy's consistency pairs are delta_t {DELTA_T:g} apart in time (the reference's: 0.01)" in text
     assert "cropped to the world-frame box x (-0.6, 0.6), y (0.3, 1), z (0.005, 0.6) m: the table plane (z = 0) dropped" in text
     pending = [r for r in DECLARED if r != parse_run(RUN)]
     for r in pending:
@@ -135,6 +137,17 @@ def test_checkpoint_from_other_settings_is_refused(pipeline, tmp_path, capsys):
     assert len(err) == 1 and "trained with other settings" in err[0]
     assert results.main(_args(tmp_path, "--runs", RUN, "--lr", "3e-4")) == 1     # same steps, another lr
     assert "lr 0.001" in capsys.readouterr().err
+    assert results.main(_args(tmp_path, "--runs", RUN, "--delta-t", "0.1")) == 1  # another consistency gap
+    assert "delta_t 0.25" in capsys.readouterr().err
+
+
+def test_only_flowpolicy_trains_with_the_consistency_gap(tmp_path):
+    lay = Layout(tmp_path, tmp_path, tmp_path / "R.md")
+    fp = train_argv(Run("hammer", "flowpolicy"), Settings(delta_t=0.3), lay)
+    assert fp[fp.index("--delta-t") + 1] == "0.3"
+    assert "--delta-t" not in train_argv(Run("hammer", "ddim"), Settings(delta_t=0.3), lay)
+    with pytest.raises(ValueError, match="delta_t"):
+        Settings(delta_t=1.0)
 
 
 def test_parse_run():
