@@ -147,25 +147,22 @@ ARCHIVES: dict[str, tuple[str, str]] = {
 
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
 FINDINGS: tuple[str, ...] = (
-    "Dropping the table plane from the clouds, the one change against the table-kept matrix (below), raised the "
-    "mean success of FlowPolicy from 49.8% to 59.4% and of DDIM from 50.4% to 80.0%, most on hammer (FlowPolicy "
-    "0 -> 31.7, DDIM 11.7 -> 70.0), as the validation probe that chose it had shown (hammer 5 -> 40 and 25 -> 70). "
-    "With the table kept, 55-65% of the 512 sampled points described the table plane, which never changes; "
-    "without it the objects and the gripper get all of them.",
-    "At 1000 steps DDIM-10 is ahead of one-step FlowPolicy on assembly, drawer-open and hammer (33.3 / 98.3 / "
-    "70.0 against 16.7 / 55.0 / 31.7) and level with it on door-open (98.3 +- 1.4 vs 97.2 +- 1.6 over three "
-    "training seeds) and button-press-wall. FlowPolicy's "
-    "held-out action MSE is 2.3-4.7x DDIM's on every task (drawer-open 0.018 vs 0.0054, hammer 0.018 vs 0.0077, "
-    "assembly 0.014 vs 0.0037), its in-training rollouts trailed DDIM's from the first evaluation points "
-    "(drawer-open 0.5-0.7 throughout, DDIM 1.0 from step 500), and on hammer both were still rising at step "
-    "1000 (FlowPolicy 0.1 -> 0.5 over the last 500 steps, DDIM 0.2 -> 0.6): at this budget the one-step "
-    "consistency model fits the demos more slowly than the denoising one; the paper's parity with DP3 was "
-    "measured after ~3000 epochs on a GPU. FlowPolicy answers in 6.5-10 ms per call against DDIM's 32 ms "
-    "(p50, 1 thread).",
-    "One training seed per task but door-open (three seeds: 95.0-98.3 for FlowPolicy, 96.7-100 for DDIM) leaves "
-    "gaps of up to ~35 points in doubt: on the validation layouts drawer-open "
-    "FlowPolicy went from 62.5% to 100% between training seeds 0 and 1 (table-kept probes). Assembly stays the "
-    "weakest task for both methods.",
+    "Training FlowPolicy's consistency pairs 0.25 apart in time instead of the reference's 0.01, the one change "
+    "against the delta_t 0.01 matrix (below), raised its mean success from 59.4% to 72.7% (assembly 16.7 -> "
+    "35.0, drawer-open 55.0 -> 80.0, hammer 31.7 -> 53.3, button-press-wall 96.7 -> 98.3, door-open 97.2 -> "
+    "96.7 over three training seeds), as the validation probes that chose it had shown (hammer 40 -> 65, "
+    "drawer-open 52.5 -> 85). With r = min(t + delta_t, 1), only the pairs whose r reaches 1 are tied to the data "
+    "itself: 1% of them at 0.01, a quarter at 0.25, and consistency then has a few hops per segment to carry it "
+    "back instead of ~50. FlowPolicy's held-out action MSE fell 1.6-2.1x on every task; it is now 1.5-2.2x "
+    "DDIM's (it was 2.3-4.7x).",
+    "DDIM-10 still leads on drawer-open (98.3 vs 80.0) and hammer (70.0 vs 53.3); FlowPolicy is level with it or "
+    "ahead on assembly (35.0 vs 33.3), button-press-wall (98.3 vs 100) and door-open (96.7 +- 1.4 vs 98.3 +- 1.4). On "
+    "hammer and assembly FlowPolicy's in-training rollouts were still rising at step 1000 (0.5 -> 0.7 and "
+    "0.4 -> 0.6 over the last 250 steps). FlowPolicy answers in 7.2-9.1 ms per call against DDIM's 32 ms (p50, "
+    "1 thread).",
+    "One training seed per task but door-open leaves gaps of up to ~35 points in doubt: on the validation "
+    "layouts drawer-open FlowPolicy went from 62.5% to 100% between training seeds 0 and 1 (table-kept probes). "
+    "Assembly stays the weakest task for both methods (the expert: 100%).",
 )
 
 # What happened to a run that its JSON does not say; printed under the table.
