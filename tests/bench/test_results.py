@@ -138,7 +138,7 @@ def test_checkpoint_from_other_settings_is_refused(pipeline, tmp_path, capsys):
     assert results.main(_args(tmp_path, "--runs", RUN, "--lr", "3e-4")) == 1     # same steps, another lr
     assert "lr 0.001" in capsys.readouterr().err
     assert results.main(_args(tmp_path, "--runs", RUN, "--delta-t", "0.1")) == 1  # another consistency gap
-    assert "delta_t 0.25" in capsys.readouterr().err
+    assert f"delta_t {DELTA_T}" in capsys.readouterr().err
 
 
 def test_only_flowpolicy_trains_with_the_consistency_gap(tmp_path):
