@@ -35,7 +35,8 @@ WARMUP = 200
 # Chosen on the validation layouts (`fp-bench probe`, table-free clouds, the matrix's other settings, training
 # seed 0, 40 episodes): hammer 0.01 -> 40%, 0.25 -> 65%, 0.5 -> 22.5% (the whole second segment is then plain
 # regression, but the first segment learns only from the second's extrapolated predictions);
-# drawer-open 0.01 -> 52.5%, 0.25 -> 85%. DDIM has no consistency pairs and ignores it.
+# drawer-open 0.01 -> 52.5%, 0.25 -> 85%. Probed after the matrix ran: 0.1 -> hammer 35%, drawer-open 70%
+# (hammer's 0.01 > 0.1 says a single training seed is noisy). DDIM has no consistency pairs and ignores it.
 DELTA_T = 0.25
 
 
