@@ -15,6 +15,8 @@ import shlex
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from flowpolicy.policy.config import ConsistencyConfig
+
 TASKS = ("door-open", "assembly", "button-press-wall", "drawer-open", "hammer")
 METHODS = ("flowpolicy", "ddim")
 
@@ -68,8 +70,7 @@ class Settings:
                              f"{self.rollout_episodes}")
         if not self.eval_seeds:
             raise ValueError("eval_seeds must not be empty")
-        if not 0 < self.delta_t < 1:
-            raise ValueError(f"delta_t must be in (0, 1), got {self.delta_t}")
+        ConsistencyConfig(delta_t=self.delta_t)   # the policy's own check of the range
 
     def to_dict(self) -> dict:
         d = asdict(self)
