@@ -76,10 +76,11 @@ def _differences(header: dict, targs: argparse.Namespace) -> str:
     recorded = {"method": header.get("method"), "preset": cfg.get("preset"), "steps": prov.get("steps"),
                 "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
                 "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"),
-                "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"]}
+                "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"],
+                "prediction": cfg["consistency"].get("prediction", "velocity")}
     wanted = {"method": targs.method, "preset": targs.preset, "steps": targs.steps, "batch_size": targs.batch_size,
               "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t,
-              "target": targs.target}
+              "target": targs.target, "prediction": targs.prediction}
     return ", ".join(f"{k} {recorded[k]} != {wanted[k]}" for k in wanted if recorded[k] != wanted[k])
 
 
@@ -114,7 +115,8 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
-        "target": cfg["consistency"]["target"], "crop": recorded_crop(header),
+        "target": cfg["consistency"]["target"], "prediction": cfg["consistency"].get("prediction", "velocity"),
+        "crop": recorded_crop(header),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -154,6 +156,8 @@ def probe_lines(probes: list[dict]) -> list[str]:
         dt = f"{p['delta_t']:g}" if p["method"] == "flowpolicy" else "-"
         if p["method"] == "flowpolicy" and p.get("target", "live") != "live":
             dt += f", target {p['target']}"
+        if p["method"] == "flowpolicy" and p.get("prediction", "velocity") != "velocity":
+            dt += f", predicts the {p['prediction']}"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

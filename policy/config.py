@@ -16,6 +16,9 @@ FLOW_TIME_SCALE = 99.0
 
 METHODS = ("flowpolicy", "ddim")
 TARGETS = ("live", "stopgrad", "ema")
+# What the FlowPolicy network outputs: the velocity itself (reference code), or the clean action chunk x_1,
+# from which the velocity of the straight path is (x_1_hat - x_t) / (1 - t) (as DP3's DDIM predicts the sample).
+PREDICTIONS = ("velocity", "sample")
 
 
 def _positive(name: str, value: Any) -> None:
@@ -105,6 +108,7 @@ class ConsistencyConfig:
     alpha: float = 1e-5
     num_inference_steps: int = 1
     target: str = "live"  # live (reference code) | stopgrad (original CFM) | ema (paper text)
+    prediction: str = "velocity"  # velocity (reference code) | sample (see PREDICTIONS)
 
     def __post_init__(self) -> None:
         _positive("num_segments", self.num_segments)
@@ -117,6 +121,8 @@ class ConsistencyConfig:
             raise ValueError(f"alpha must be >= 0, got {self.alpha}")
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
 
 
 @dataclass(frozen=True)
@@ -196,12 +202,13 @@ def make_config(
     n_action_steps: int = 4,
     target: str = "live",
     delta_t: float = ConsistencyConfig.delta_t,
+    prediction: str = ConsistencyConfig.prediction,
 ) -> PolicyConfig:
     """A config from a named preset and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     return PolicyConfig(
-        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t),
+        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction),
         method=method, preset=preset,
     )

@@ -15,6 +15,9 @@ from .flow import ConsistencyTerms, consistency_fm_loss, euler_sample, network_t
 from .normalizer import RangeNormalizer
 from .unet import ConditionalUnet1D
 
+# Floor of 1 - t when the velocity is derived from a predicted sample (prediction "sample").
+SAMPLE_MIN_GAP = 1e-3
+
 
 class Policy(nn.Module):
     def __init__(self, config: PolicyConfig):
@@ -47,8 +50,15 @@ class Policy(nn.Module):
         return self.encoder(self.point_normalizer.normalize(points[..., :3]), self.state_normalizer.normalize(agent_pos))
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Flow velocity at x (B, T, Da), flow time t (B,) in [0, 1]."""
-        return self.unet(x, network_time(t), cond)
+        """Flow velocity at x (B, T, Da), flow time t (B,) in [0, 1].
+
+        With prediction "sample" the network outputs the clean chunk and the velocity is the straight path's
+        towards it; the gap 1 - t is floored so that r = 1 (whose velocity the loss never uses) stays finite.
+        """
+        out = self.unet(x, network_time(t), cond)
+        if self.config.consistency.prediction == "velocity":
+            return out
+        return (out - x) / (1 - t).clamp(min=SAMPLE_MIN_GAP).view(-1, 1, 1)
 
     def sample_noise(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
         p = next(self.parameters())

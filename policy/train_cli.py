@@ -7,7 +7,7 @@ import sys
 
 import torch
 
-from .config import PRESETS, TARGETS, ConsistencyConfig, make_config
+from .config import PREDICTIONS, PRESETS, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .sampler import window_indices
 from .train import TrainConfig, split_episodes, train
@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta-t", type=float, default=ConsistencyConfig.delta_t,
                    help="time gap of the consistency pairs (flowpolicy only; default %(default)g, the reference's): "
                         "the data term of the loss scales with it")
+    p.add_argument("--prediction", default=ConsistencyConfig.prediction, choices=PREDICTIONS,
+                   help="what the network outputs (flowpolicy only): the velocity (reference) or the clean "
+                        "action chunk, from which the velocity is derived")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
     g.add_argument("--epochs", type=int, help="passes over the training windows")
@@ -69,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         if n_points > n_data_points:
             raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
-                             action_dim=data.data["action"].shape[1], method=args.method, target=args.target, delta_t=args.delta_t)
+                             action_dim=data.data["action"].shape[1], method=args.method, target=args.target, delta_t=args.delta_t,
+                             prediction=args.prediction)
         steps = args.steps or 3000
         if args.epochs:
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)

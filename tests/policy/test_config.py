@@ -1,4 +1,5 @@
 import dataclasses
+import json
 
 import pytest
 
@@ -47,6 +48,16 @@ def test_unknown_preset_and_method_are_refused():
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, target="slow")
     with pytest.raises(ValueError, match="delta_t"):
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, delta_t=0.0)
+    with pytest.raises(ValueError, match="prediction must be one of"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, prediction="noise")
+
+
+def test_configs_written_before_the_prediction_field_read_as_velocity():
+    cfg = make_config("tiny", n_points=1, state_dim=1, action_dim=1, prediction="sample")
+    d = json.loads(cfg.to_json())
+    assert PolicyConfig.from_json(json.dumps(d)).consistency.prediction == "sample"
+    del d["consistency"]["prediction"]
+    assert PolicyConfig.from_json(json.dumps(d)).consistency.prediction == "velocity"
 
 
 def test_configs_are_frozen():

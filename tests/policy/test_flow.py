@@ -89,3 +89,17 @@ def test_boundary_uses_segment_end_as_target():
     zero = lambda x, t: torch.zeros_like(x)  # noqa: E731
     terms = consistency_fm_loss(zero, zero, x_1, cfg, torch.Generator().manual_seed(0))
     assert terms.loss.item() > 0  # f_t = x_t != x_1 although both velocities agree
+
+
+def test_sample_prediction_derives_the_straight_path_velocity_from_the_predicted_chunk():
+    policy = Policy(make_config("tiny", n_points=16, state_dim=9, action_dim=4, prediction="sample")).eval()
+    x = torch.randn(3, 4, 4)
+    cond = policy.encode(torch.randn(3, 2, 16, 3), torch.randn(3, 2, 9)).detach()
+    t = torch.tensor([0.01, 0.5, 0.9])
+    x_1_hat = policy.unet(x, t * 99.0, cond)
+    v = policy.velocity(x, t, cond)
+    assert torch.allclose(v, (x_1_hat - x) / (1 - t).view(-1, 1, 1), atol=1e-5)
+    # Where the loss anchors to the data (s = 1), the segment end point is the predicted chunk itself.
+    assert torch.allclose(x + (1 - t).view(-1, 1, 1) * v, x_1_hat, atol=1e-5)
+    # r = 1 (its velocity is never used by the loss) stays finite.
+    assert torch.isfinite(policy.velocity(x, torch.ones(3), cond)).all()

@@ -54,6 +54,16 @@ def test_fp_train_delta_t_reaches_the_checkpoint(toy, tmp_path):
     assert load_checkpoint(out).config.consistency.delta_t == 0.1
 
 
+def test_fp_train_prediction_reaches_the_checkpoint(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--batch-size", "8", "--prediction", "sample", "--no-progress"]) == 0
+    assert load_checkpoint(out).config.consistency.prediction == "sample"
+    with pytest.raises(SystemExit):
+        train_cli.main(["--data", str(toy), "--out", str(out), "--prediction", "noise"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
 def _weights(path):
     return load_checkpoint(path).policy.state_dict()
 
