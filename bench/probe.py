@@ -77,10 +77,12 @@ def _differences(header: dict, targs: argparse.Namespace) -> str:
                 "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
                 "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"),
                 "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"],
-                "prediction": cfg["consistency"].get("prediction", "velocity")}
+                "prediction": cfg["consistency"].get("prediction", "velocity"),
+                "num_segments": cfg["consistency"]["num_segments"]}
     wanted = {"method": targs.method, "preset": targs.preset, "steps": targs.steps, "batch_size": targs.batch_size,
               "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t,
-              "target": targs.target, "prediction": targs.prediction}
+              "target": targs.target, "prediction": targs.prediction,
+              "num_segments": targs.num_segments}
     return ", ".join(f"{k} {recorded[k]} != {wanted[k]}" for k in wanted if recorded[k] != wanted[k])
 
 
@@ -116,7 +118,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
         "target": cfg["consistency"]["target"], "prediction": cfg["consistency"].get("prediction", "velocity"),
-        "crop": recorded_crop(header),
+        "num_segments": cfg["consistency"]["num_segments"], "crop": recorded_crop(header),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -158,6 +160,8 @@ def probe_lines(probes: list[dict]) -> list[str]:
             dt += f", target {p['target']}"
         if p["method"] == "flowpolicy" and p.get("prediction", "velocity") != "velocity":
             dt += f", predicts the {p['prediction']}"
+        if p["method"] == "flowpolicy" and p.get("num_segments", 2) != 2:
+            dt += f", {p['num_segments']} segment(s)"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

@@ -203,12 +203,14 @@ def make_config(
     target: str = "live",
     delta_t: float = ConsistencyConfig.delta_t,
     prediction: str = ConsistencyConfig.prediction,
+    num_segments: int = ConsistencyConfig.num_segments,
 ) -> PolicyConfig:
     """A config from a named preset and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     return PolicyConfig(
-        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction),
+        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction,
+                                                                  num_segments=num_segments),
         method=method, preset=preset,
     )

@@ -10,14 +10,15 @@ from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy, _example
 from flowpolicy.policy.policy import Policy
 
 
-def _policy(method: str) -> Policy:
+def _policy(method: str, prediction: str = "velocity") -> Policy:
     torch.manual_seed(0)
-    return Policy(make_config("tiny", n_points=64, state_dim=5, action_dim=3, method=method)).eval()
+    return Policy(make_config("tiny", n_points=64, state_dim=5, action_dim=3, method=method,
+                              prediction=prediction)).eval()
 
 
-@pytest.mark.parametrize("method", ["flowpolicy", "ddim"])
-def test_onnx_equals_torch(method):
-    policy = fold_policy(_policy(method))
+@pytest.mark.parametrize("method, prediction", [("flowpolicy", "velocity"), ("flowpolicy", "sample"), ("ddim", "velocity")])
+def test_onnx_equals_torch(method, prediction):
+    policy = fold_policy(_policy(method, prediction))
     onnx = OnnxPolicy.build(policy, threads=1)  # build() itself checks batches 1 and 3
     inputs = _example(policy, 5, seed=7)
     with torch.inference_mode():
