@@ -161,7 +161,7 @@ def probe_lines(probes: list[dict]) -> list[str]:
         if p["method"] == "flowpolicy" and p.get("prediction", "velocity") != "velocity":
             dt += f", predicts the {p['prediction']}"
         if p["method"] == "flowpolicy" and p.get("num_segments", 2) != 2:
-            dt += f", {p['num_segments']} segment(s)"
+            dt += f", {p['num_segments']} segment" + ("s" if p["num_segments"] != 1 else "")
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

@@ -22,6 +22,7 @@ from pathlib import Path
 from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions
 from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.engine import BatchingOptions
+from flowpolicy.server.models import BACKENDS
 
 log = logging.getLogger("fp-serve")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
@@ -53,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
     p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    p.add_argument("--backend", default="auto", choices=["auto", "onnx", "folded", "eager"],
+    p.add_argument("--backend", default="auto", choices=BACKENDS,
                    help="auto (default): onnx on the CPU, folded on a GPU; onnx: the folded policy in ONNX Runtime "
                    "(CPU); folded: convolutions reduced to their live taps for the horizon (exact, faster); "
                    "eager: as trained")
