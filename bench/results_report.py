@@ -39,6 +39,10 @@ def _seeds(rec: dict) -> str:
     return " / ".join(f"{100 * v:.0f}" for v in rec["success_per_seed"].values())
 
 
+# One colour per method and training seed, the same in every panel.
+_CURVE_COLORS = {"flowpolicy": ("tab:red", "tab:orange", "tab:brown"), "ddim": ("tab:blue", "tab:cyan", "tab:purple")}
+
+
 def plot(results: dict[Run, dict], path: Path) -> bool:
     """Per task: held-out action MSE of the EMA policy vs training step, one line per run, and below it the
     in-training rollout success where the runs recorded one; False if no run has a history."""
@@ -59,7 +63,7 @@ def plot(results: dict[Run, dict], path: Path) -> bool:
             for r, hist in sorted((c for c in curves if c[0].task == task), key=lambda c: (c[0].method, c[0].seed)):
                 pts = [(h["step"], h[key]) for h in hist if h.get(key) is not None]
                 if pts:
-                    ax.plot(*zip(*pts), label=f"{r.method} s{r.seed}",
+                    ax.plot(*zip(*pts), label=f"{r.method} s{r.seed}", color=_CURVE_COLORS[r.method][r.seed % 3],
                             linestyle="-" if r.method == "flowpolicy" else "--", marker="." if key == "success" else None)
             if key == "val_mse":
                 ax.set_yscale("log")
@@ -158,18 +162,21 @@ def _protocol_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
 
 
 def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: list[str]) -> list[str]:
-    """Per task and method: this matrix's success beside an earlier matrix's, and the change."""
+    """Per task and method: this matrix's success beside an earlier matrix's, and the change, over the training
+    seeds both ran (a seed only one of them has would otherwise pass for a change of setting)."""
     import numpy as np
 
-    def mean(results, task, method):
-        vals = [rec["success_mean"] for rec in _runs_of(results, task, method)]
+    def mean(results, task, method, seeds):
+        vals = [results[r]["success_mean"] for r in results if (r.task, r.method) == (task, method) and r.seed in seeds]
         return float(np.mean(vals)) if vals else None
 
     lines = ["| task | FlowPolicy: this matrix / earlier | DDIM: this matrix / earlier |", "|---|---|---|"]
     for task in tasks:
         cells = []
         for method in ("flowpolicy", "ddim"):
-            now, before = mean(current, task, method), mean(earlier, task, method)
+            seeds = ({r.seed for r in current if (r.task, r.method) == (task, method)}
+                     & {r.seed for r in earlier if (r.task, r.method) == (task, method)})
+            now, before = mean(current, task, method, seeds), mean(earlier, task, method, seeds)
             if now is None or before is None:
                 cells.append("-")
             else:
@@ -268,7 +275,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
             out += [f"## Earlier matrix: {title}", "", f"{about} Its result JSONs are in "
                     f"`{os.path.relpath(lay.docs / folder, lay.report.parent)}/`.", ""]
             out += _summary_lines(old_runs, old_experts, tasks) + [""]
-            out += ["The same tasks in both matrices (success %, fixed final checkpoint, mean over training seeds):",
+            out += ["The same tasks in both matrices (success %, fixed final checkpoint, mean over the training "
+                    "seeds both ran):",
                     ""] + _versus_lines(results, old_runs, tasks) + [""]
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "

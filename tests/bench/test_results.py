@@ -187,3 +187,11 @@ def test_run_lock_is_exclusive_and_taken_over_when_stale(tmp_path):
     assert a.acquire()
     a.release()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_archive_comparison_uses_the_training_seeds_both_matrices_ran():
+    from flowpolicy.bench.results_report import _versus_lines
+    current = {Run("hammer", "flowpolicy", 0): {"success_mean": 0.5}, Run("hammer", "flowpolicy", 1): {"success_mean": 0.9},
+               Run("hammer", "ddim", 1): {"success_mean": 0.8}}
+    earlier = {Run("hammer", "flowpolicy", 0): {"success_mean": 0.3}, Run("hammer", "ddim", 0): {"success_mean": 0.7}}
+    assert _versus_lines(current, earlier, ["hammer"])[-1] == "| hammer | 50.0 / 30.0 (+20.0) | - |"
