@@ -107,6 +107,9 @@ DECLARED: tuple[Run, ...] = (
     *(Run(t, m, 0) for t in TASKS[1:] for m in METHODS),
     Run("door-open", "flowpolicy", 1), Run("door-open", "flowpolicy", 2),
     Run("door-open", "ddim", 1), Run("door-open", "ddim", 2),
+    # A second training seed where one seed leaves the two methods' gap in doubt (hammer's validation probes
+    # at delta_t 0.25 moved from 65% to 92.5% between training seeds 0 and 1).
+    *(Run(t, m, 1) for t in ("hammer", "drawer-open", "assembly") for m in METHODS),
 )
 
 # Shipped checkpoints: run -> path under the repository root (EMA weights only, <= 20 MB).
@@ -150,21 +153,26 @@ ARCHIVES: dict[str, tuple[str, str]] = {
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
 FINDINGS: tuple[str, ...] = (
     "Training FlowPolicy's consistency pairs 0.25 apart in time instead of the reference's 0.01, the one change "
-    "against the delta_t 0.01 matrix (below), raised its mean success from 59.4% to 72.7% (assembly 16.7 -> "
-    "35.0, drawer-open 55.0 -> 80.0, hammer 31.7 -> 53.3, button-press-wall 96.7 -> 98.3, door-open 97.2 -> "
-    "96.7 over three training seeds), as the validation probes that chose it had shown (hammer 40 -> 65, "
-    "drawer-open 52.5 -> 85). With r = min(t + delta_t, 1), only the pairs whose r reaches 1 are tied to the data "
-    "itself: 1% of them at 0.01, a quarter at 0.25, and consistency then has a few hops per segment to carry it "
-    "back instead of ~50. FlowPolicy's held-out action MSE fell 1.6-2.1x on every task; it is now 1.5-2.2x "
+    "against the delta_t 0.01 matrix (below), raised its mean success at training seed 0 from 59.4% to 72.7% "
+    "(assembly 16.7 -> 35.0, drawer-open 55.0 -> 80.0, hammer 31.7 -> 53.3, button-press-wall 96.7 -> 98.3, "
+    "door-open 97.2 -> 96.7 over three training seeds), as the validation probes that chose it had shown (hammer "
+    "40 -> 65, drawer-open 52.5 -> 85). With r = min(t + delta_t, 1), only the pairs whose r reaches 1 are tied to "
+    "the data itself: 1% of them at 0.01, a quarter at 0.25, and consistency then has a few hops per segment to "
+    "carry it back instead of ~50. FlowPolicy's held-out action MSE fell 1.6-2.1x on every task; it is 1.5-3.4x "
     "DDIM's (it was 2.3-4.7x).",
-    "DDIM-10 still leads on drawer-open (98.3 vs 80.0) and hammer (70.0 vs 53.3); FlowPolicy is level with it or "
-    "ahead on assembly (35.0 vs 33.3), button-press-wall (98.3 vs 100) and door-open (96.7 +- 1.4 vs 98.3 +- 1.4). On "
-    "hammer and assembly FlowPolicy's in-training rollouts were still rising at step 1000 (0.5 -> 0.7 and "
-    "0.4 -> 0.6 over the last 250 steps). FlowPolicy answers in 7.2-9.1 ms per call against DDIM's 32 ms (p50, "
-    "1 thread).",
-    "One training seed per task but door-open leaves gaps of up to ~35 points in doubt: on the validation "
-    "layouts drawer-open FlowPolicy went from 62.5% to 100% between training seeds 0 and 1 (table-kept probes). "
-    "Assembly stays the weakest task for both methods (the expert: 100%).",
+    "A second training seed on hammer, drawer-open and assembly moved single runs by up to 28 points (hammer "
+    "FlowPolicy 53.3 -> 81.7, DDIM 70.0 -> 88.3; drawer-open FlowPolicy 80.0 -> 100), so the table's gaps under "
+    "~15 points are within training-seed noise. Over those seeds DDIM-10 leads on drawer-open (99.2 vs 90.0) "
+    "and hammer (79.2 vs 67.5), FlowPolicy on assembly (40.0 vs 34.2), and the two are level on door-open and "
+    "button-press-wall; assembly stays the weakest task for both (the expert: 100%). On assembly "
+    "FlowPolicy's in-training rollouts climbed from 0 at step 250 to their best, 0.6-0.7, at steps 875-1000 in "
+    "both seeds, so a longer budget may lift it. FlowPolicy answers in 7.2-11.2 ms per call against DDIM's "
+    "32-60 ms (p50, 1 thread, on a shared machine).",
+    "Two FlowPolicy changes probed on the validation layouts after the matrix (training seed 0 unless said, "
+    "delta_t 0.25) were not taken: a network that outputs the clean action chunk, the velocity derived from it "
+    "(`fp-train --prediction sample`), halved the held-out action MSE and reached 100% on drawer-open (velocity: "
+    "85%) but 40% / 57.5% on hammer over training seeds 0 / 1 (velocity: 65% / 92.5%); one consistency segment "
+    "instead of the paper's two did worse on both (hammer 32.5%, drawer-open 62.5%).",
 )
 
 # What happened to a run that its JSON does not say; printed under the table.
