@@ -209,8 +209,5 @@ def make_config(
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
-    return PolicyConfig(
-        spec=spec, network=PRESETS[preset], consistency=ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction,
-                                                                  num_segments=num_segments),
-        method=method, preset=preset,
-    )
+    consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments)
+    return PolicyConfig(spec=spec, network=PRESETS[preset], consistency=consistency, method=method, preset=preset)

@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the data term of the loss scales with it")
     p.add_argument("--num-segments", type=int, default=ConsistencyConfig.num_segments,
                    help="time segments of the consistency loss (flowpolicy only; default %(default)d, the paper's): "
-                        "only the last one is tied to the data, the others to the next segment's start")
+                        "only pairs in the last one reach the data itself, the others meet their segment's end by consistency")
     p.add_argument("--prediction", default=ConsistencyConfig.prediction, choices=PREDICTIONS,
                    help="what the network outputs (flowpolicy only): the velocity (reference) or the clean "
                         "action chunk, from which the velocity is derived")
@@ -75,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         if n_points > n_data_points:
             raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
-                             action_dim=data.data["action"].shape[1], method=args.method, target=args.target, delta_t=args.delta_t,
-                             prediction=args.prediction, num_segments=args.num_segments)
+                             action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
+                             delta_t=args.delta_t, prediction=args.prediction, num_segments=args.num_segments)
         steps = args.steps or 3000
         if args.epochs:
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)
