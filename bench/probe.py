@@ -155,13 +155,15 @@ def probe_lines(probes: list[dict]) -> list[str]:
         v = p["validation"]
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
         mse = f"{p['final_val_mse']:.4f}" if p.get("final_val_mse") is not None else "-"
-        dt = f"{p['delta_t']:g}" if p["method"] == "flowpolicy" else "-"
-        if p["method"] == "flowpolicy" and p.get("target", "live") != "live":
-            dt += f", target {p['target']}"
-        if p["method"] == "flowpolicy" and p.get("prediction", "velocity") != "velocity":
-            dt += f", predicts the {p['prediction']}"
-        if p["method"] == "flowpolicy" and p.get("num_segments", 2) != 2:
-            dt += f", {p['num_segments']} segment" + ("s" if p["num_segments"] != 1 else "")
+        dt = "-"
+        if p["method"] == "flowpolicy":     # the consistency settings that differ from the reference's
+            dt = f"{p['delta_t']:g}"
+            if p.get("target", "live") != "live":
+                dt += f", target {p['target']}"
+            if p.get("prediction", "velocity") != "velocity":
+                dt += f", predicts the {p['prediction']}"
+            if p.get("num_segments", 2) != 2:
+                dt += f", {p['num_segments']} segment" + ("s" if p["num_segments"] != 1 else "")
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

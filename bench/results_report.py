@@ -166,20 +166,19 @@ def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: lis
     seeds both ran (a seed only one of them has would otherwise pass for a change of setting)."""
     import numpy as np
 
-    def mean(results, task, method, seeds):
-        vals = [results[r]["success_mean"] for r in results if (r.task, r.method) == (task, method) and r.seed in seeds]
-        return float(np.mean(vals)) if vals else None
+    def by_seed(results, task, method):
+        return {r.seed: rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (task, method)}
 
     lines = ["| task | FlowPolicy: this matrix / earlier | DDIM: this matrix / earlier |", "|---|---|---|"]
     for task in tasks:
         cells = []
         for method in ("flowpolicy", "ddim"):
-            seeds = ({r.seed for r in current if (r.task, r.method) == (task, method)}
-                     & {r.seed for r in earlier if (r.task, r.method) == (task, method)})
-            now, before = mean(current, task, method, seeds), mean(earlier, task, method, seeds)
-            if now is None or before is None:
+            now_s, before_s = by_seed(current, task, method), by_seed(earlier, task, method)
+            seeds = now_s.keys() & before_s.keys()
+            if not seeds:
                 cells.append("-")
             else:
+                now, before = (float(np.mean([d[k] for k in seeds])) for d in (now_s, before_s))
                 cells.append(f"{100 * now:.1f} / {100 * before:.1f} ({100 * (now - before):+.1f})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines
