@@ -110,6 +110,8 @@ DECLARED: tuple[Run, ...] = (
     # A second training seed where one seed leaves the two methods' gap in doubt (hammer's validation probes
     # at delta_t 0.25 moved from 65% to 92.5% between training seeds 0 and 1).
     *(Run(t, m, 1) for t in ("hammer", "drawer-open", "assembly") for m in METHODS),
+    # A third seed there: the second moved single runs by up to 28 points (hammer FlowPolicy 53.3 -> 81.7).
+    *(Run(t, m, 2) for t in ("hammer", "drawer-open", "assembly") for m in METHODS),
 )
 
 # Shipped checkpoints: run -> path under the repository root (EMA weights only, <= 20 MB).
