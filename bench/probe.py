@@ -78,11 +78,12 @@ def _differences(header: dict, targs: argparse.Namespace) -> str:
                 "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"),
                 "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"],
                 "prediction": cfg["consistency"].get("prediction", "velocity"),
-                "num_segments": cfg["consistency"]["num_segments"]}
+                "num_segments": cfg["consistency"]["num_segments"],
+                "pair_limit": cfg["consistency"].get("pair_limit", "end")}
     wanted = {"method": targs.method, "preset": targs.preset, "steps": targs.steps, "batch_size": targs.batch_size,
               "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t,
               "target": targs.target, "prediction": targs.prediction,
-              "num_segments": targs.num_segments}
+              "num_segments": targs.num_segments, "pair_limit": targs.pair_limit}
     return ", ".join(f"{k} {recorded[k]} != {wanted[k]}" for k in wanted if recorded[k] != wanted[k])
 
 
@@ -118,7 +119,8 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
         "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
         "target": cfg["consistency"]["target"], "prediction": cfg["consistency"].get("prediction", "velocity"),
-        "num_segments": cfg["consistency"]["num_segments"], "crop": recorded_crop(header),
+        "num_segments": cfg["consistency"]["num_segments"],
+        "pair_limit": cfg["consistency"].get("pair_limit", "end"), "crop": recorded_crop(header),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -164,6 +166,8 @@ def probe_lines(probes: list[dict]) -> list[str]:
                 dt += f", predicts the {p['prediction']}"
             if p.get("num_segments", 2) != 2:
                 dt += f", {p['num_segments']} segment" + ("s" if p["num_segments"] != 1 else "")
+            if p.get("pair_limit", "end") != "end":
+                dt += f", pairs within their {p['pair_limit']}"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")

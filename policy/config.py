@@ -19,6 +19,11 @@ TARGETS = ("live", "stopgrad", "ema")
 # What the FlowPolicy network outputs: the velocity itself (reference code), or the clean action chunk x_1,
 # from which the velocity of the straight path is (x_1_hat - x_t) / (1 - t) (as DP3's DDIM predicts the sample).
 PREDICTIONS = ("velocity", "sample")
+# How far the later time of a consistency pair, r = t + delta_t, may reach: the end of the flow, r <= 1
+# (reference code: pairs late in the first segment reach into the second), or the end of t's own segment,
+# r <= s (the paper's text: each segment's pairs stay inside it, and those that reach its end meet
+# x_s = s x_1 + (1 - s) x_0 there, as the last segment's meet the data at r = 1).
+PAIR_LIMITS = ("end", "segment")
 
 
 def _positive(name: str, value: Any) -> None:
@@ -109,6 +114,7 @@ class ConsistencyConfig:
     num_inference_steps: int = 1
     target: str = "live"  # live (reference code) | stopgrad (original CFM) | ema (paper text)
     prediction: str = "velocity"  # velocity (reference code) | sample (see PREDICTIONS)
+    pair_limit: str = "end"  # end (reference code) | segment (paper text; see PAIR_LIMITS)
 
     def __post_init__(self) -> None:
         _positive("num_segments", self.num_segments)
@@ -123,6 +129,8 @@ class ConsistencyConfig:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.pair_limit not in PAIR_LIMITS:
+            raise ValueError(f"pair_limit must be one of {PAIR_LIMITS}, got {self.pair_limit!r}")
 
 
 @dataclass(frozen=True)
@@ -204,10 +212,12 @@ def make_config(
     delta_t: float = ConsistencyConfig.delta_t,
     prediction: str = ConsistencyConfig.prediction,
     num_segments: int = ConsistencyConfig.num_segments,
+    pair_limit: str = ConsistencyConfig.pair_limit,
 ) -> PolicyConfig:
     """A config from a named preset and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
-    consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments)
+    consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
+                                    pair_limit=pair_limit)
     return PolicyConfig(spec=spec, network=PRESETS[preset], consistency=consistency, method=method, preset=preset)

@@ -53,9 +53,10 @@ def consistency_fm_loss(
     shape = (b, 1, 1)
     x_0 = torch.randn(x_1.shape, generator=generator, device=x_1.device, dtype=x_1.dtype)
     t = torch.rand(b, generator=generator, device=x_1.device, dtype=x_1.dtype) * (1 - cfg.eps) + cfg.eps
-    r = (t + cfg.delta_t).clamp(max=1.0)
     segments = torch.linspace(0, 1, cfg.num_segments + 1, device=x_1.device, dtype=x_1.dtype)
     s = segments[torch.searchsorted(segments, t, side="left").clamp(min=1)]
+    # At r = s, f_r below is x_s itself: with pair_limit "segment" every segment's pairs meet its end point.
+    r = torch.minimum(t + cfg.delta_t, s) if cfg.pair_limit == "segment" else (t + cfg.delta_t).clamp(max=1.0)
     t3, r3, s3 = t.view(shape), r.view(shape), s.view(shape)
     x_t = t3 * x_1 + (1 - t3) * x_0
     x_r = r3 * x_1 + (1 - r3) * x_0

@@ -7,7 +7,7 @@ import sys
 
 import torch
 
-from .config import PREDICTIONS, PRESETS, TARGETS, ConsistencyConfig, make_config
+from .config import PAIR_LIMITS, PREDICTIONS, PRESETS, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .sampler import window_indices
 from .train import TrainConfig, split_episodes, train
@@ -33,7 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "the data term of the loss scales with it")
     p.add_argument("--num-segments", type=int, default=ConsistencyConfig.num_segments,
                    help="time segments of the consistency loss (flowpolicy only; default %(default)d, the paper's): "
-                        "only pairs in the last one reach the data itself, the others meet their segment's end by consistency")
+                        "only pairs in the last one reach the data itself, the others meet their segment's end by consistency "
+                        "(or, with --pair-limit segment, at its end point)")
+    p.add_argument("--pair-limit", default=ConsistencyConfig.pair_limit, choices=PAIR_LIMITS,
+                   help="how far a consistency pair's later time t + delta_t may reach (flowpolicy only): the end "
+                        "of the flow (default, the reference code's) or the end of t's own segment (the paper's "
+                        "text), where the pair then meets the segment's end point")
     p.add_argument("--prediction", default=ConsistencyConfig.prediction, choices=PREDICTIONS,
                    help="what the network outputs (flowpolicy only): the velocity (reference) or the clean "
                         "action chunk, from which the velocity is derived")
@@ -76,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
-                             delta_t=args.delta_t, prediction=args.prediction, num_segments=args.num_segments)
+                             delta_t=args.delta_t, prediction=args.prediction, num_segments=args.num_segments,
+                             pair_limit=args.pair_limit)
         steps = args.steps or 3000
         if args.epochs:
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)

@@ -62,6 +62,8 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     assert err.startswith("fp-bench probe: error: ") and "delta_t 0.05 != 0.1" in err and len(err.splitlines()) == 1
     assert probe.main(_args(root) + ["--", *TINY, "--prediction", "sample"]) == 2   # another network output
     assert "prediction velocity != sample" in capsys.readouterr().err
+    assert probe.main(_args(root) + ["--", *TINY, "--pair-limit", "segment"]) == 2   # pairs kept in a segment
+    assert "pair_limit end != segment" in capsys.readouterr().err
     assert ckpt.stat().st_mtime_ns == before
 
 
@@ -80,8 +82,8 @@ def test_list_prints_the_recorded_probes(root, capsys):
 def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     rec = json.loads((root / "docs" / "door-open__flowpolicy__s0__tiny.json").read_text())
     assert "| 0.05 |" in probe.probe_lines([rec])[-1]
-    rec = {**rec, "prediction": "sample", "num_segments": 1}
-    assert "| 0.05, predicts the sample, 1 segment |" in probe.probe_lines([rec])[-1]
+    rec = {**rec, "prediction": "sample", "num_segments": 1, "pair_limit": "segment"}
+    assert "| 0.05, predicts the sample, 1 segment, pairs within their segment |" in probe.probe_lines([rec])[-1]
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -50,14 +50,18 @@ def test_unknown_preset_and_method_are_refused():
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, delta_t=0.0)
     with pytest.raises(ValueError, match="prediction must be one of"):
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, prediction="noise")
+    with pytest.raises(ValueError, match="pair_limit must be one of"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, pair_limit="data")
 
 
-def test_configs_written_before_the_prediction_field_read_as_velocity():
-    cfg = make_config("tiny", n_points=1, state_dim=1, action_dim=1, prediction="sample")
+def test_configs_written_before_the_prediction_and_pair_limit_fields_read_as_the_reference():
+    cfg = make_config("tiny", n_points=1, state_dim=1, action_dim=1, prediction="sample", pair_limit="segment")
     d = json.loads(cfg.to_json())
-    assert PolicyConfig.from_json(json.dumps(d)).consistency.prediction == "sample"
-    del d["consistency"]["prediction"]
-    assert PolicyConfig.from_json(json.dumps(d)).consistency.prediction == "velocity"
+    cc = PolicyConfig.from_json(json.dumps(d)).consistency
+    assert (cc.prediction, cc.pair_limit) == ("sample", "segment")
+    del d["consistency"]["prediction"], d["consistency"]["pair_limit"]
+    cc = PolicyConfig.from_json(json.dumps(d)).consistency
+    assert (cc.prediction, cc.pair_limit) == ("velocity", "end")
 
 
 def test_configs_are_frozen():

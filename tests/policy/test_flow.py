@@ -47,11 +47,12 @@ def _straight_line_field(x_1):
     return field
 
 
+@pytest.mark.parametrize("pair_limit", ["end", "segment"])
 @pytest.mark.parametrize("segments", [1, 2, 4])
-def test_true_velocity_gives_zero_consistency_loss(segments):
+def test_true_velocity_gives_zero_consistency_loss(segments, pair_limit):
     torch.manual_seed(0)
     x_1 = torch.randn(64, 4, 3)
-    cfg = ConsistencyConfig(num_segments=segments)
+    cfg = ConsistencyConfig(num_segments=segments, pair_limit=pair_limit, delta_t=0.25)
     field = _straight_line_field(x_1)
     terms = consistency_fm_loss(field, field, x_1, cfg, torch.Generator().manual_seed(1))
     assert terms.loss.item() < 1e-9
@@ -80,6 +81,27 @@ def test_other_targets_train(target):
     terms.loss.backward()
     assert all(p.grad is not None for p in policy.unet.parameters())
     assert all(p.grad is None for p in ema.parameters())
+
+
+def _pair_times(cfg, n=512):
+    """-> (t, r) (n,) of one loss evaluation, as the two branches were called."""
+    times = []
+    field = lambda x, t: (times.append(t), torch.zeros_like(x))[1]  # noqa: E731
+    consistency_fm_loss(field, field, torch.randn(n, 4, 2), cfg, torch.Generator().manual_seed(0))
+    return times
+
+
+@pytest.mark.parametrize("pair_limit", ["end", "segment"])
+def test_pair_limit_keeps_pairs_inside_their_segment_or_the_flow(pair_limit):
+    t, r = _pair_times(ConsistencyConfig(delta_t=0.25, pair_limit=pair_limit))
+    s = torch.where(t <= 0.5, 0.5, 1.0)
+    assert torch.all(r <= 1) and torch.allclose(r[t > 0.75], torch.ones(()))
+    crossing = (t > 0.25) & (t <= 0.5)  # first-segment pairs that t + delta_t carries past its end
+    assert crossing.sum() > 50
+    if pair_limit == "segment":   # there f_r = x_r + (s - r) v_r is the segment's end point x_s itself
+        assert torch.all(r <= s) and torch.allclose(r[crossing], torch.full((), 0.5))
+    else:
+        assert torch.allclose(r, (t + 0.25).clamp(max=1)) and torch.all(r[crossing] > 0.5)
 
 
 def test_boundary_uses_segment_end_as_target():

@@ -54,16 +54,20 @@ def test_fp_train_delta_t_reaches_the_checkpoint(toy, tmp_path):
     assert load_checkpoint(out).config.consistency.delta_t == 0.1
 
 
-def test_fp_train_prediction_and_segments_reach_the_checkpoint(toy, tmp_path, capsys):
+def test_fp_train_flow_options_reach_the_checkpoint(toy, tmp_path, capsys):
     out = tmp_path / "m.pt"
     assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
-                           "--batch-size", "8", "--prediction", "sample", "--num-segments", "1", "--no-progress"]) == 0
+                           "--batch-size", "8", "--prediction", "sample", "--num-segments", "1",
+                           "--pair-limit", "segment", "--no-progress"]) == 0
     cc = load_checkpoint(out).config.consistency
-    assert (cc.prediction, cc.num_segments) == ("sample", 1)
+    assert (cc.prediction, cc.num_segments, cc.pair_limit) == ("sample", 1, "segment")
     assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--num-segments", "0"]) == 2
     assert "num_segments must be a positive integer" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         train_cli.main(["--data", str(toy), "--out", str(out), "--prediction", "noise"])
+    assert "invalid choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_cli.main(["--data", str(toy), "--out", str(out), "--pair-limit", "data"])
     assert "invalid choice" in capsys.readouterr().err
 
 
