@@ -63,6 +63,19 @@ def override(base: list[str], extra: list[str]) -> list[str]:
     return out + rest
 
 
+def without_paths(train: list[str]) -> list[str]:
+    """fp-train argv less its --data and --out: after `fp-bench probe --`, every setting of this probe, so the
+    recorded command repeats it even after the matrix's settings change."""
+    out, i = [], 0
+    while i < len(train):
+        if train[i] in ("--data", "--out"):
+            i += 2
+            continue
+        out.append(train[i])
+        i += 1
+    return out
+
+
 def probe_argvs(run: Run, s: Settings, lay: ProbeLayout, extra: list[str]) -> tuple[list[str], list[str]]:
     """-> (fp-train argv, fp-eval argv): the matrix's training command with the extra fp-train arguments."""
     train = override(train_argv(run, replace(s, rollout_episodes=0), lay), extra)
@@ -131,7 +144,9 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
         "commands": {"collect": shell("fp-collect", collect_argv(run.task, s, lay)), "train": shell("fp-train", train),
                      "eval": shell("fp-eval", evaluate),
                      "probe": shell("fp-bench probe", ["--task", run.task, "--method", run.method, "--seed",
-                                                       str(run.seed), "--name", lay.name, "--", *extra])},
+                                                       str(run.seed), "--name", lay.name, "--data-work",
+                                                       str(lay.data_work), "--",
+                                                       *without_paths(train)])},
         "machine": machine(), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_json(lay.result(run), rec)

@@ -5,10 +5,13 @@ The figures are checked against the env's episode flags and the validation layou
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
 from flowpolicy.bench import cli, probe
+from flowpolicy.bench.results_matrix import Run, Settings
+from flowpolicy.policy import train_cli
 from flowpolicy.sim_worker.observation import ObsConfig
 from flowpolicy.sim_worker.seeding import layout_seed
 from tests.helpers import make_toy_dataset
@@ -48,6 +51,16 @@ def test_the_probe_scores_the_validation_layouts(root):
     for opt, value in zip(TINY[::2], TINY[1::2]):                 # each option once, with the probe's value
         assert train.count(opt) == 1 and train[train.index(opt) + 1] == value
     assert "--rollout-episodes" not in train
+    # the probe command carries every setting, so it repeats this probe whatever the matrix's settings are later
+    probe_cmd = rec["commands"]["probe"].split()
+    settings = probe_cmd[probe_cmd.index("--") + 1:]
+    assert probe_cmd[probe_cmd.index("--data-work") + 1] == str(root / "matrix")     # the same demos
+    assert "--data" not in settings and "--out" not in settings
+    later = replace(Settings(), steps=3000, delta_t=0.5, lr=1e-4)
+    repeated = probe.probe_argvs(Run("door-open", "flowpolicy", 0), later, probe.ProbeLayout(
+        root / "matrix", root / "probes", root / "docs", "tiny"), settings)[0]
+    parse = train_cli.build_parser().parse_args
+    assert parse(repeated) == parse(train[1:])
     assert rec["commands"]["eval"].endswith("--layouts validation")
 
 
