@@ -173,11 +173,13 @@ FINDINGS: tuple[str, ...] = (
     "action MSE fell 1.14-1.62x in every run (median 1.31x; DDIM's 0.94-2.02x, median 1.15x), so a longer budget "
     "may lift it. FlowPolicy answers "
     "in 6.8-11.2 ms per call against DDIM's 32-60 ms (p50, 1 thread, on a shared machine).",
-    "Two FlowPolicy changes probed on the validation layouts after the matrix (training seed 0 unless said, "
+    "Three FlowPolicy changes probed on the validation layouts after the matrix (training seed 0 unless said, "
     "delta_t 0.25) were not taken: a network that outputs the clean action chunk, the velocity derived from it "
     "(`fp-train --prediction sample`), halved the held-out action MSE and reached 100% on drawer-open (velocity: "
     "85%) but 40% / 57.5% on hammer over training seeds 0 / 1 (velocity: 65% / 92.5%); one consistency segment "
-    "instead of the paper's two did worse on both (hammer 32.5%, drawer-open 62.5%).",
+    "instead of the paper's two did worse on both (hammer 32.5%, drawer-open 62.5%); and consistency pairs kept "
+    "inside their time segment, meeting its end point there as the paper's text has it (`fp-train --pair-limit "
+    "segment`), did worse on every point (hammer 50% / 87.5% over seeds 0 / 1, drawer-open 75%).",
 )
 
 # What happened to a run that its JSON does not say; printed under the table.
