@@ -63,12 +63,13 @@ def override(base: list[str], extra: list[str]) -> list[str]:
     return out + rest
 
 
-def without_paths(train: list[str]) -> list[str]:
-    """fp-train argv less its --data and --out: after `fp-bench probe --`, every setting of this probe, so the
-    recorded command repeats it even after the matrix's settings change."""
+def probe_settings(train: list[str]) -> list[str]:
+    """fp-train argv less what the probe's own options set (--data, --out, --method, --seed): after
+    `fp-bench probe --`, every setting of this probe, so its recorded command repeats it even after the
+    matrix's settings change."""
     out, i = [], 0
     while i < len(train):
-        if train[i] in ("--data", "--out"):
+        if train[i] in ("--data", "--out", "--method", "--seed"):
             i += 2
             continue
         out.append(train[i])
@@ -146,7 +147,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
                      "probe": shell("fp-bench probe", ["--task", run.task, "--method", run.method, "--seed",
                                                        str(run.seed), "--name", lay.name, "--data-work",
                                                        str(lay.data_work), "--",
-                                                       *without_paths(train)])},
+                                                       *probe_settings(train)])},
         "machine": machine(), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_json(lay.result(run), rec)

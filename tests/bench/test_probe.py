@@ -55,7 +55,7 @@ def test_the_probe_scores_the_validation_layouts(root):
     probe_cmd = rec["commands"]["probe"].split()
     settings = probe_cmd[probe_cmd.index("--") + 1:]
     assert probe_cmd[probe_cmd.index("--data-work") + 1] == str(root / "matrix")     # the same demos
-    assert "--data" not in settings and "--out" not in settings
+    assert not {"--data", "--out", "--method", "--seed"} & set(settings)     # the probe's own options set those
     later = replace(Settings(), steps=3000, delta_t=0.5, lr=1e-4)
     repeated = probe.probe_argvs(Run("door-open", "flowpolicy", 0), later, probe.ProbeLayout(
         root / "matrix", root / "probes", root / "docs", "tiny"), settings)[0]
