@@ -6,7 +6,8 @@ Settings are chosen on these probes, never on the evaluation episodes of the res
 on the matrix's own dataset (the same 10 demos) with the matrix's settings, overridden by the fp-train
 arguments after `--`, then runs `fp-eval --layouts validation` (a layout stream disjoint from both the demo
 and the evaluation layouts). Each finished probe writes a small JSON under docs/results/probes/, which
-the results report lists; a second call with the same name reuses the checkpoint and the evaluation.
+the results report lists, with commands that repeat it exactly (its `probe` command names every fp-train
+setting, not only the changed ones); a second call with the same name reuses the checkpoint and the evaluation.
 """
 from __future__ import annotations
 
