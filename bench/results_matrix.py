@@ -171,8 +171,8 @@ FINDINGS: tuple[str, ...] = (
     "task for both (the expert: 100%); FlowPolicy's in-training rollouts there climbed from 0 at step 250 to "
     "their best, 0.6-0.7, at steps 875-1000 in seeds 0 and 1, and over the last 250 steps FlowPolicy's held-out "
     "action MSE fell 1.14-1.62x in every run (median 1.31x; DDIM's 0.94-2.02x, median 1.15x), so a longer budget "
-    "may lift it. FlowPolicy answers "
-    "in 6.8-11.2 ms per call against DDIM's 32-60 ms (p50, 1 thread, on a shared machine).",
+    "may lift it. FlowPolicy answers in 6.8-11.2 ms per call against DDIM's 32-60 ms (p50, 1 thread, on a "
+    "shared machine).",
     "Three FlowPolicy changes probed on the validation layouts after the matrix (training seed 0 unless said, "
     "delta_t 0.25) were not taken: a network that outputs the clean action chunk, the velocity derived from it "
     "(`fp-train --prediction sample`), halved the held-out action MSE and reached 100% on drawer-open (velocity: "
