@@ -173,6 +173,11 @@ FINDINGS: tuple[str, ...] = (
     "action MSE fell 1.14-1.62x in every run (median 1.31x; DDIM's 0.94-2.02x, median 1.15x), so a longer budget "
     "may lift it. FlowPolicy answers in 6.8-11.2 ms per call against DDIM's 32-60 ms (p50, 1 thread, on a "
     "shared machine).",
+    "Assembly is budget-bound for both methods: at twice the budget (2000 steps, otherwise the matrix's "
+    "settings; validation layouts, training seed 0; 26-27 min per run here, over the ~20-minute cap) both reached "
+    "72.5%, against 35.0% (FlowPolicy) and 25.0% (DDIM) at 1000 steps on the same episodes; FlowPolicy's "
+    "held-out action MSE went on falling to step 2000 (0.0066 at 1000 -> 0.0035), DDIM's levelled off after "
+    "step 1250 (0.0019-0.0023).",
     "Three FlowPolicy changes probed on the validation layouts after the matrix (training seed 0 unless said, "
     "delta_t 0.25) were not taken: a network that outputs the clean action chunk, the velocity derived from it "
     "(`fp-train --prediction sample`), halved the held-out action MSE and reached 100% on drawer-open (velocity: "
