@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from flowpolicy.policy.config import ConsistencyConfig
 from flowpolicy.sim_worker.tasks import keeps_table
 
 from .results_matrix import METHODS, Run, Settings, collect_argv, eval_argv, shell, train_argv
@@ -26,6 +27,13 @@ from .results_stages import (ResultsError, ensure_dataset, machine, per_seed_sta
                              read_ckpt_header, recorded_crop, sha256, training_history)
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+FLOW_FIELDS = ("delta_t", "target", "prediction", "num_segments", "pair_limit")   # FlowPolicy's probed settings
+REFERENCE = ConsistencyConfig()
+
+
+def flow_settings(cfg: dict) -> dict:
+    """A checkpoint config's consistency settings; a field written before it existed reads as the default."""
+    return {k: cfg["consistency"].get(k, getattr(REFERENCE, k)) for k in FLOW_FIELDS}
 
 
 @dataclass(frozen=True)
@@ -90,15 +98,10 @@ def _differences(header: dict, targs: argparse.Namespace) -> str:
     prov, cfg = header["provenance"], header["config"]
     recorded = {"method": header.get("method"), "preset": cfg.get("preset"), "steps": prov.get("steps"),
                 "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
-                "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"),
-                "delta_t": cfg["consistency"]["delta_t"], "target": cfg["consistency"]["target"],
-                "prediction": cfg["consistency"].get("prediction", "velocity"),
-                "num_segments": cfg["consistency"]["num_segments"],
-                "pair_limit": cfg["consistency"].get("pair_limit", "end")}
+                "warmup": prov["train"]["warmup_steps"], "seed": prov.get("seed"), **flow_settings(cfg)}
     wanted = {"method": targs.method, "preset": targs.preset, "steps": targs.steps, "batch_size": targs.batch_size,
-              "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed, "delta_t": targs.delta_t,
-              "target": targs.target, "prediction": targs.prediction,
-              "num_segments": targs.num_segments, "pair_limit": targs.pair_limit}
+              "lr": targs.lr, "warmup": min(targs.warmup, targs.steps), "seed": targs.seed,
+              **{k: getattr(targs, k) for k in FLOW_FIELDS}}
     return ", ".join(f"{k} {recorded[k]} != {wanted[k]}" for k in wanted if recorded[k] != wanted[k])
 
 
@@ -132,10 +135,7 @@ def run_probe(run: Run, s: Settings, lay: ProbeLayout, extra: list[str], log=pri
     rec = {
         "name": lay.name, "task": run.task, "method": run.method, "train_seed": run.seed,
         "steps": prov["steps_done"], "batch_size": prov["train"]["batch_size"], "lr": prov["train"]["lr"],
-        "warmup": prov["train"]["warmup_steps"], "delta_t": cfg["consistency"]["delta_t"],
-        "target": cfg["consistency"]["target"], "prediction": cfg["consistency"].get("prediction", "velocity"),
-        "num_segments": cfg["consistency"]["num_segments"],
-        "pair_limit": cfg["consistency"].get("pair_limit", "end"), "crop": recorded_crop(header),
+        "warmup": prov["train"]["warmup_steps"], **flow_settings(cfg), "crop": recorded_crop(header),
         "train_seconds": prov["train_seconds"],
         "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
         "validation": {"success_per_seed": summary["per_seed_success_rate"], "success_mean": mean,
@@ -176,15 +176,16 @@ def probe_lines(probes: list[dict]) -> list[str]:
         mse = f"{p['final_val_mse']:.4f}" if p.get("final_val_mse") is not None else "-"
         dt = "-"
         if p["method"] == "flowpolicy":     # the consistency settings that differ from the reference's
-            dt = f"{p['delta_t']:g}"
-            if p.get("target", "live") != "live":
-                dt += f", target {p['target']}"
-            if p.get("prediction", "velocity") != "velocity":
-                dt += f", predicts the {p['prediction']}"
-            if p.get("num_segments", 2) != 2:
-                dt += f", {p['num_segments']} segment" + ("s" if p["num_segments"] != 1 else "")
-            if p.get("pair_limit", "end") != "end":
-                dt += f", pairs within their {p['pair_limit']}"
+            f = {k: p.get(k, getattr(REFERENCE, k)) for k in FLOW_FIELDS}
+            dt = f"{f['delta_t']:g}"
+            if f["target"] != REFERENCE.target:
+                dt += f", target {f['target']}"
+            if f["prediction"] != REFERENCE.prediction:
+                dt += f", predicts the {f['prediction']}"
+            if f["num_segments"] != REFERENCE.num_segments:
+                dt += f", {f['num_segments']} segment" + ("s" if f["num_segments"] != 1 else "")
+            if f["pair_limit"] != REFERENCE.pair_limit:
+                dt += f", pairs within their {f['pair_limit']}"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {_table_in_cloud(p)} | {p['train_seed']} | {p['steps']} | {p['batch_size']} | {p['lr']:g} | "
                    f"{dt} | {100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min |")
