@@ -25,7 +25,11 @@ class PointEncoder(nn.Module):
         self.projection = nn.Sequential(nn.Linear(d_in, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.projection(self.mlp(points).amax(dim=-2))
+        # max with indices, as DP3's torch.max(x, 1)[0]: its backward scatters the gradient to the arg-max
+        # points, where amax's compares the whole (B, N, C) activation with the maximum again (eq, mul, sum),
+        # ~25% of a cpu-small training step. Same forward; the same gradient except at exact ties of
+        # positive activations (ties at 0 get no gradient through the ReLU under either).
+        return self.projection(self.mlp(points).max(dim=-2).values)
 
 
 class StateEncoder(nn.Module):

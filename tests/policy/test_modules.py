@@ -44,3 +44,18 @@ def test_gradients_reach_every_parameter():
     terms.loss.backward()
     missing = [n for n, p in policy.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert missing == []
+
+
+def test_point_encoder_pooling_matches_amax_in_value_and_gradient():
+    # The max-with-indices pooling is a faster backward, not a different model: the same output and
+    # parameter gradients as pooling with amax (random inputs have no ties of positive activations).
+    torch.manual_seed(0)
+    enc = PointEncoder((16, 32), 8)
+    pts = torch.randn(3, 200, 3)
+    out = enc(pts)
+    grads = torch.autograd.grad(out.square().sum(), list(enc.parameters()))
+    ref = enc.projection(enc.mlp(pts).amax(dim=-2))
+    ref_grads = torch.autograd.grad(ref.square().sum(), list(enc.parameters()))
+    assert torch.equal(out, ref)
+    for g, r in zip(grads, ref_grads):
+        assert torch.allclose(g, r, rtol=1e-5, atol=1e-7)
