@@ -4,6 +4,7 @@
     fp-bench results --list               # the matrix and what is done / pending
     fp-bench results --runs door-open/flowpolicy/s0 --runs door-open/ddim/s0
     fp-bench results --report-only        # rebuild docs/RESULTS.md and its plot from docs/results/*.json
+    fp-bench results --next               # the same for the next matrix (NEXT: 2000 steps), beside it
 
 Each stage calls the project's own command (fp-collect, fp-train, fp-eval, expert_check) with the argv
 that docs/RESULTS.md prints, and is skipped when its output already exists; an interrupted training
@@ -17,11 +18,14 @@ import sys
 import time
 from pathlib import Path
 
-from .results_matrix import DECLARED, SHIPPED, Layout, Run, Settings, parse_run, with_overrides
+from .results_matrix import DECLARED, NEXT, SHIPPED, Layout, Run, Settings, parse_run, with_overrides
 from .results_stages import (ResultsError, RunLock, ensure_evaluated, ensure_expert, ensure_per_call,
                              ensure_trained, read_ckpt_header, record_run, ship)
 
 PROG = "fp-bench results"
+WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
+SETTINGS = ("preset", "steps", "batch_size", "n_points", "demos", "episodes", "eval_seeds", "max_steps", "eval_every",
+            "threads", "lr", "warmup", "rollout_episodes", "delta_t")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,9 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true", help="print the matrix and each run's status, run nothing")
     p.add_argument("--report-only", action="store_true", help="only rebuild the report from the result JSONs")
     p.add_argument("--no-train-after", metavar="HH:MM", help="start no training stage after this UTC time")
-    p.add_argument("--work", default="runs/results", help="datasets, checkpoints, eval logs (default runs/results)")
-    p.add_argument("--docs", default="docs/results", help="result JSONs (default docs/results)")
-    p.add_argument("--report", default="docs/RESULTS.md", help="report to rebuild (default docs/RESULTS.md)")
+    p.add_argument("--next", action="store_true",
+                   help="the next matrix instead (NEXT in bench/results_matrix.py: its own folders and settings); "
+                        "docs/RESULTS.md is rebuilt too, it summarises the next matrix")
+    p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
+    p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
+    p.add_argument("--report", help=f"report to rebuild (default {REPORT})")
     p.add_argument("--ship", action="append", metavar="TASK/METHOD/sSEED=PATH",
                    help="export a finished run's checkpoint to PATH (default: the declared shipped ones; 'none')")
     g = p.add_argument_group("settings (default: the declared matrix's; a changed setting needs fresh --work/--docs)")
@@ -84,15 +91,20 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = lambda msg: print(msg, flush=True)  # noqa: E731
     try:
-        seeds = tuple(int(x) for x in args.eval_seeds.split(",")) if args.eval_seeds else None
-        s = with_overrides(Settings(), preset=args.preset, steps=args.steps, batch_size=args.batch_size,
-                           n_points=args.n_points, demos=args.demos, episodes=args.episodes, eval_seeds=seeds,
-                           max_steps=args.max_steps, eval_every=args.eval_every, threads=args.threads,
-                           lr=args.lr, warmup=args.warmup, rollout_episodes=args.rollout_episodes,
-                           delta_t=args.delta_t)
-        lay = Layout(Path(args.work), Path(args.docs), Path(args.report))
+        if args.eval_seeds:
+            args.eval_seeds = tuple(int(x) for x in args.eval_seeds.split(","))
+        overrides = {k: getattr(args, k) for k in SETTINGS}
+        main_lay = Layout(Path(args.work or WORK), Path(args.docs or DOCS), Path(args.report or REPORT))
+        if args.next:
+            given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *SETTINGS)
+                     if getattr(args, k) is not None]
+            if given:
+                raise ValueError(f"--next runs the next matrix with its own folders and settings (NEXT in "
+                                 f"bench/results_matrix.py); drop {' '.join(given)}")
+            s, lay, ships = NEXT.settings(), NEXT.layout(main_lay.docs), {}
+        else:
+            s, lay, ships = with_overrides(Settings(), **overrides), main_lay, _ships(args)
         runs = list(dict.fromkeys(args.runs or DECLARED))
-        ships = _ships(args)
         from . import results_report
         if args.list:
             for r in runs:
@@ -133,6 +145,9 @@ def main(argv: list[str] | None = None) -> int:
         results_report.build(lay, list(dict.fromkeys([*DECLARED, *runs])), s,
                              shipped={r: str(p) for r, p in ships.items()})
         log(f"report: {lay.report}")
+        if args.next:           # the declared report summarises the next matrix
+            results_report.build(main_lay, list(DECLARED), Settings(), shipped={r: str(p) for r, p in SHIPPED.items()})
+            log(f"report: {main_lay.report}")
         return 0
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; run the same command again to resume", file=sys.stderr)

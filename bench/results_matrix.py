@@ -152,6 +152,38 @@ ARCHIVES: dict[str, tuple[str, str]] = {
         "run started with a 3000-step budget and was resumed after its step-500 checkpoint with --steps 1500.")),
 }
 
+@dataclass(frozen=True)
+class NextMatrix:
+    """A matrix run beside the declared one, in its own folders, so that the declared table stays whole until
+    the new one has every row (then it becomes the declared matrix and the old one an archive)."""
+    folder: str                     # its result JSONs: <docs>/<folder>/
+    work: str
+    report: str                     # its own report (not committed; the declared report shows a summary)
+    overrides: dict                 # its settings: the declared matrix's with these changed
+    title: str
+    about: str
+
+    def settings(self) -> Settings:
+        return replace(Settings(), **self.overrides)
+
+    def layout(self, docs: Path) -> Layout:
+        return Layout(Path(self.work), docs / self.folder, Path(self.report))
+
+
+# Twice the step budget. Assembly is budget-bound for both methods (findings below) and FlowPolicy's held-out
+# MSE was still falling at step 1000 in every run. The ~20-minute cap is per run, so each run trains alone on
+# both cores (2000 steps in ~17 min here) instead of side by side on one core each (~27 min); eval_every doubles
+# to keep the declared matrix's 8 evaluation points (and 80 in-training rollout episodes). Same demos (its
+# data folder may be a link to the declared matrix's), network, lr schedule and evaluation episodes.
+NEXT = NextMatrix(
+    folder="steps2000", work="runs/results-2000", report="runs/results-2000/RESULTS.md",
+    overrides={"steps": 2000, "eval_every": 250, "threads": 2},
+    title="twice the budget (2000 steps), in progress",
+    about=("The declared runs at 2000 optimizer steps instead of 1000, each training alone with 2 torch threads "
+           "(`threads` 2) and evaluated every 250 steps; everything else as above (the same demos, network, "
+           "learning-rate schedule and evaluation episodes; the expert rows are copies)."),
+)
+
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
 FINDINGS: tuple[str, ...] = (
     "Training FlowPolicy's consistency pairs 0.25 apart in time instead of the reference's 0.01, the one change "

@@ -15,7 +15,7 @@ from flowpolicy.policy.config import ConsistencyConfig
 from flowpolicy.sim_worker.tasks import keeps_table
 
 from .probe import load_probes, probe_lines
-from .results_matrix import ARCHIVES, FINDINGS, NOTES, Layout, Run, Settings
+from .results_matrix import ARCHIVES, DECLARED, FINDINGS, NEXT, NOTES, Layout, Run, Settings
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
 
@@ -107,13 +107,13 @@ def _crop_clause(results: dict[Run, dict]) -> str:
             f"plane (z = 0) {'kept' if keeps_table(crop) else 'dropped'}")
 
 
-def _speed_clause(results: dict[Run, dict]) -> str:
-    """The training speed the records show (runs shared the machine, so the range is wide)."""
+def _speed_clause(results: dict[Run, dict], s: Settings) -> str:
+    """The training speed the records show (one-thread runs shared the machine, so their range is wide)."""
     rates = [rec["steps"] / rec["train_seconds"] for rec in results.values() if rec.get("train_seconds")]
     if not rates:
         return ""
-    return (f": the runs below trained at {min(rates):.2f}-{max(rates):.2f} steps/s, two or more side by side "
-            "on the 2 cores")
+    how = "two or more side by side on the 2 cores" if s.threads == 1 else "one at a time"
+    return f": the runs below trained at {min(rates):.2f}-{max(rates):.2f} steps/s, {how}"
 
 
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
@@ -213,6 +213,23 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     return lines
 
 
+def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list[str]:
+    """The next matrix (NEXT) in the declared report: what has finished, beside the declared runs."""
+    nxt = NEXT.layout(lay.docs)
+    runs, experts = load_results(nxt.docs)
+    if not runs or lay.docs == nxt.docs:
+        return []
+    done = sum(r in runs for r in DECLARED)
+    return [f"## Next matrix: {NEXT.title}", "",
+            f"{NEXT.about} {done} of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` runs "
+            f"the rest (resumable) and rebuilds this section. Its result JSONs are in "
+            f"`{os.path.relpath(nxt.docs, lay.report.parent)}/`, their rows and commands in its own report "
+            f"(`{nxt.report}`, rebuilt by the same command).", ""] + _summary_lines(runs, experts, tasks) + [
+            "", "Against the goal, at this budget:", ""] + _goal_lines(runs, tasks) + [
+            "", "The same tasks in both matrices (success %, fixed final checkpoint, mean over the training seeds "
+            f"both ran; this matrix: {NEXT.settings().steps} steps, earlier: {Settings().steps}):", ""] + _versus_lines(runs, results, tasks) + [""]
+
+
 def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None) -> Path:
     results, experts = load_results(lay.docs)
     if results:                     # describe the protocol the records were made with, not today's defaults
@@ -232,10 +249,11 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            f"plus one more episode held out for the learning curve only. {s.n_points} points per cloud"
            + _crop_clause(results) + ".",
            f"- Training: preset `{s.preset}`, {s.steps} optimizer steps, batch {s.batch_size}, AdamW at lr {s.lr:g} "
-           f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, one torch thread per run. "
+           f"(cosine schedule, {s.warmup} warm-up steps), EMA; the same network, data and budget for both methods, "
+           f"{s.threads} torch thread{'s' if s.threads > 1 else ''} per run. "
            f"FlowPolicy's consistency pairs are delta_t {s.delta_t:g} apart in time (the reference's: "
            f"{ConsistencyConfig.delta_t:g}). "
-           "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results) + ".",
+           "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results, s) + ".",
            f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
            f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "
            "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
@@ -268,6 +286,7 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
                 "settings can be compared on success without looking at the episodes of the table above. Each row "
                 f"is a JSON in `{os.path.relpath(lay.docs / 'probes', lay.report.parent)}/` with its exact commands.",
                 ""] + probe_lines(probes) + [""]
+    out += _next_lines(lay, results, tasks)
     for folder, (title, about) in ARCHIVES.items():
         old_runs, old_experts = load_results(lay.docs / folder)
         if old_runs:

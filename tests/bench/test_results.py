@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
 from flowpolicy.bench import results
-from flowpolicy.bench.results_matrix import DECLARED, DELTA_T, Layout, Run, Settings, parse_run, train_argv
+from flowpolicy.bench.results_matrix import DECLARED, DELTA_T, NEXT, Layout, Run, Settings, parse_run, train_argv
 from flowpolicy.sim_worker.observation import ObsConfig
 
 TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
@@ -195,3 +196,37 @@ def test_archive_comparison_uses_the_training_seeds_both_matrices_ran():
                Run("hammer", "ddim", 1): {"success_mean": 0.8}}
     earlier = {Run("hammer", "flowpolicy", 0): {"success_mean": 0.3}, Run("hammer", "ddim", 0): {"success_mean": 0.7}}
     assert _versus_lines(current, earlier, ["hammer"])[-1] == "| hammer | 50.0 / 30.0 (+20.0) | - |"
+
+
+def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp_path):
+    docs = tmp_path / "docs"
+    (docs / NEXT.folder).mkdir(parents=True)
+    for name in ("door-open__flowpolicy__s0.json", "door-open__expert.json"):
+        (docs / NEXT.folder / name).write_text((pipeline / "docs" / name).read_text())
+    assert results.main(["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"),
+                         "--report-only", "--ship", "none"]) == 0
+    current, nxt = (tmp_path / "R.md").read_text().split(f"## Next matrix: {NEXT.title}")
+    assert "| door-open | pending | pending |" in current      # the next matrix is not counted as a current result
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    assert f"| door-open | {100 * rec['success_mean']:.1f} | pending |" in nxt
+    assert f"1 of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` runs the rest" in nxt
+
+
+def test_next_matrix_keeps_its_own_folders_and_settings(capsys):
+    s = NEXT.settings()
+    assert s != Settings() and {k for k in s.to_dict() if s.to_dict()[k] != Settings().to_dict()[k]} == set(NEXT.overrides)
+    lay = NEXT.layout(Layout(Path("runs/results"), Path("docs/results"), Path("docs/RESULTS.md")).docs)
+    assert lay.docs == Path("docs/results") / NEXT.folder and lay.work != Path("runs/results")
+    for flag in (["--steps", "3"], ["--work", "w"], ["--rollout-episodes", "0"], ["--ship", "none"]):
+        assert results.main(["--next", "--list", *flag]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"drop {flag[0]}" in err[0]
+
+
+def test_committed_next_matrix_records_were_made_with_its_settings():
+    root = Path(__file__).resolve().parents[2]
+    for path in sorted((root / "docs" / "results" / NEXT.folder).glob("*.json")):
+        rec = json.loads(path.read_text())
+        if rec["method"] != "expert":
+            assert rec["settings"] == NEXT.settings().to_dict(), path.name
+            assert f"--steps {NEXT.settings().steps} " in rec["commands"]["train"], path.name
