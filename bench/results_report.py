@@ -203,7 +203,8 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
         f = float(np.mean(by[(t, "flowpolicy")]))
         if by[(t, "ddim")]:
             d = float(np.mean(by[(t, "ddim")]))
-            rel = "at least as high as" if f >= d else "below"
+            # equal successes averaged over different per-seed rates differ in the last bits (49/60 both)
+            rel = "at least as high as" if f >= d - 1e-9 else "below"
             lines.append(f"- {t}: FlowPolicy {100 * f:.1f}% is {rel} the DDIM baseline's {100 * d:.1f}% at the same budget.")
         else:
             lines.append(f"- {t}: the DDIM baseline has not been run yet.")

@@ -230,3 +230,13 @@ def test_committed_next_matrix_records_were_made_with_its_settings():
         if rec["method"] != "expert":
             assert rec["settings"] == NEXT.settings().to_dict(), path.name
             assert f"--steps {NEXT.settings().steps} " in rec["commands"]["train"], path.name
+
+
+def test_goal_lines_call_equal_success_level_despite_rounding():
+    from flowpolicy.bench.results_report import _goal_lines
+    # 49/60 both: (0.85 + 0.95 + 0.65) / 3 and (0.8 + 0.85 + 0.8) / 3 differ in the last bits
+    res = {Run("assembly", "flowpolicy"): {"success_mean": (0.85 + 0.95 + 0.65) / 3},
+           Run("assembly", "ddim"): {"success_mean": (0.8 + 0.85 + 0.8) / 3}}
+    assert "assembly: FlowPolicy 81.7% is at least as high as the DDIM baseline's 81.7%" in "\n".join(_goal_lines(res, ["assembly"]))
+    res[Run("assembly", "flowpolicy")] = {"success_mean": 0.8}
+    assert "assembly: FlowPolicy 80.0% is below the DDIM baseline's 81.7%" in "\n".join(_goal_lines(res, ["assembly"]))
