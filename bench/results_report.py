@@ -218,7 +218,7 @@ def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list
     """The next matrix (NEXT) in the declared report: what has finished, beside the declared runs."""
     nxt = NEXT.layout(lay.docs)
     runs, experts = load_results(nxt.docs)
-    if not runs or lay.docs == nxt.docs:
+    if not runs:
         return []
     done = sum(r in runs for r in DECLARED)
     return [f"## Next matrix: {NEXT.title}", "",

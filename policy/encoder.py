@@ -26,9 +26,9 @@ class PointEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         # max with indices, as DP3's torch.max(x, 1)[0]: its backward scatters the gradient to the arg-max
-        # points, where amax's compares the whole (B, N, C) activation with the maximum again (eq, mul, sum),
-        # ~25% of a cpu-small training step. Same forward; the same gradient except at exact ties of
-        # positive activations (ties at 0 get no gradient through the ReLU under either).
+        # points, where amax's compares the whole (B, N, C) activation with the maximum again (eq, mul, sum):
+        # ~1/4 of the encoder's forward+backward, ~1/6 of a cpu-small training step. Same forward; the same
+        # gradient except at exact ties of positive activations (ties at 0 get no gradient through the ReLU).
         return self.projection(self.mlp(points).max(dim=-2).values)
 
 
