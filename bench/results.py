@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import fields
 import time
 from pathlib import Path
 
@@ -24,8 +25,8 @@ from .results_stages import (ResultsError, RunLock, ensure_evaluated, ensure_exp
 
 PROG = "fp-bench results"
 WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
-SETTINGS = ("preset", "steps", "batch_size", "n_points", "demos", "episodes", "eval_seeds", "max_steps", "eval_every",
-            "threads", "lr", "warmup", "rollout_episodes", "delta_t")
+# The settings that have a flag of their own (the demo seed has none): argparse dests = Settings field names.
+SETTINGS = tuple(f.name for f in fields(Settings) if f.name != "demo_seed")
 
 
 def build_parser() -> argparse.ArgumentParser:
