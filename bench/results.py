@@ -144,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
                     ensure_per_call(r, s, lay, dest, log)
         # The report always covers the whole declared matrix (so unrun rows show as pending) plus any extra runs.
         results_report.build(lay, list(dict.fromkeys([*DECLARED, *runs])), s,
-                             shipped={r: str(p) for r, p in ships.items()})
+                             shipped={r: str(p) for r, p in ships.items()},
+                             command=f"{PROG} --next" if args.next else PROG)
         log(f"report: {lay.report}")
         if args.next:           # the declared report summarises the next matrix
             results_report.build(main_lay, list(DECLARED), Settings(), shipped={r: str(p) for r, p in SHIPPED.items()})

@@ -231,7 +231,9 @@ def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list
             f"both ran; this matrix: {NEXT.settings().steps} steps, earlier: {Settings().steps}):", ""] + _versus_lines(runs, results, tasks) + [""]
 
 
-def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None) -> Path:
+def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None,
+          command: str = "fp-bench results") -> Path:
+    """Write lay.report from lay.docs' JSONs; `command` is what runs this matrix (pending runs are listed with it)."""
     results, experts = load_results(lay.docs)
     if results:                     # describe the protocol the records were made with, not today's defaults
         # records made before delta_t was a matrix setting trained with the reference's
@@ -318,8 +320,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
     pending = [r for r in declared if r not in results]
     out += ["", "## Pending runs", ""]
     if pending:
-        out += ["Declared in `bench/results_matrix.py` but not run yet; `fp-bench results` runs them (resumable):", ""]
-        out += [f"- `{r.label}`: `fp-bench results --runs {r.label}`" for r in pending]
+        out += [f"Declared in `bench/results_matrix.py` but not run yet; `{command}` runs them (resumable):", ""]
+        out += [f"- `{r.label}`: `{command} --runs {r.label}`" for r in pending]
     else:
         out.append("None: every declared run has a result.")
     if has_plot:

@@ -212,6 +212,17 @@ def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp
     assert f"1 of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` runs the rest" in nxt
 
 
+def test_next_matrix_report_lists_its_pending_runs_with_next(pipeline, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)                 # NEXT's work folder and report are relative paths
+    (tmp_path / "docs" / "results" / NEXT.folder).mkdir(parents=True)
+    name = "door-open__flowpolicy__s0.json"
+    (tmp_path / "docs" / "results" / NEXT.folder / name).write_text((pipeline / "docs" / name).read_text())
+    assert results.main(["--next", "--report-only"]) == 0
+    text = (tmp_path / NEXT.report).read_text()
+    assert "`fp-bench results --next --runs door-open/ddim/s0`" in text
+    assert "`fp-bench results --runs " not in text and "--runs door-open/flowpolicy/s0`" not in text
+
+
 def test_next_matrix_keeps_its_own_folders_and_settings(capsys):
     s = NEXT.settings()
     assert s != Settings() and {k for k in s.to_dict() if s.to_dict()[k] != Settings().to_dict()[k]} == set(NEXT.overrides)
