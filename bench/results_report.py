@@ -16,6 +16,7 @@ from flowpolicy.sim_worker.tasks import keeps_table
 
 from .probe import load_probes, probe_lines
 from .results_matrix import ARCHIVES, DECLARED, FINDINGS, NEXT, NOTES, Layout, Run, Settings
+from .results_stages import SPEED_FLAGS
 
 METHOD_NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
 
@@ -114,6 +115,12 @@ def _speed_clause(results: dict[Run, dict], s: Settings) -> str:
         return ""
     how = "two or more side by side on the 2 cores" if s.threads == 1 else "one at a time"
     return f": the runs below trained at {min(rates):.2f}-{max(rates):.2f} steps/s, {how}"
+
+
+def _machine_key(rec: dict) -> str:
+    """Records with the same key ran on the same kind of machine (name, x86 model, speed flags)."""
+    m = rec["machine"]
+    return json.dumps([m.get("cpu"), m.get("cpu_id"), m.get("cpu_flags")])
 
 
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
@@ -256,7 +263,9 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
            f"{s.threads} torch thread{'s' if s.threads > 1 else ''} per run. "
            f"FlowPolicy's consistency pairs are delta_t {s.delta_t:g} apart in time (the reference's: "
            f"{ConsistencyConfig.delta_t:g}). "
-           "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results, s) + ".",
+           "The budget is sized for this 2-core CPU (at most ~20 min per run)" + _speed_clause(results, s) + "."
+           + (" They trained on more than one machine; the Machine section gives each one's speed."
+              if len({_machine_key(rec) for rec in results.values()}) > 1 else ""),
            f"- Evaluation: the fixed final EMA checkpoint (not the best of several) on {s.episodes} episodes for each of "
            f"the environment seeds {', '.join(map(str, s.eval_seeds))} ({s.episodes * len(s.eval_seeds)} episodes), "
            "evaluation layout stream (disjoint from the demo layouts); an episode succeeds when the env's success flag is "
@@ -352,13 +361,23 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
         out += [f"**{r.label}**", "```", c["collect"], c["train"], c["eval"], "```"]
     for task in sorted(experts):
         out += [f"**{task}/expert**", "```", *experts[task]["commands"]["eval"], "```"]
-    machines = {json.dumps(rec["machine"].get("cpu")): rec["machine"] for rec in results.values()}
+    machines: dict[str, list[dict]] = {}
+    for rec in results.values():
+        machines.setdefault(_machine_key(rec), []).append(rec)
     if machines:
         out += ["", "## Machine", ""]
-        for m in machines.values():
-            out.append(f"- {m['cpu']}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
-                       f"GPU: {m['gpu'] or 'none'}. The machine was shared with other jobs while these runs trained and "
-                       "evaluated, so training times and latencies are upper bounds of what it does idle.")
+        for recs in machines.values():
+            m = recs[0]["machine"]
+            lacks = [f for f in SPEED_FLAGS if f not in m.get("cpu_flags", [])]
+            ident = (f" (x86 family-model-stepping {m['cpu_id']}; {', '.join(m['cpu_flags']) or 'none of ' + ', '.join(lacks)}"
+                     + (f"; no {', '.join(lacks)}" if lacks and m["cpu_flags"] else "") + ")"
+                     if m.get("cpu_id") else " (CPU model and flags not recorded)")
+            rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
+            speed = f", training at {min(rates):.2f}-{max(rates):.2f} steps/s" if rates else ""
+            out.append(f"- {m['cpu']}{ident}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
+                       f"GPU: {m['gpu'] or 'none'}: {len(recs)} run(s){speed}. The machine was shared with other jobs "
+                       "while these runs trained and evaluated, so training times and latencies are upper bounds of "
+                       "what it does idle.")
     lay.report.parent.mkdir(parents=True, exist_ok=True)
     lay.report.write_text("\n".join(out) + "\n")
     return lay.report

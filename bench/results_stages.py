@@ -21,17 +21,30 @@ class ResultsError(Exception):
     """A problem the user can fix (stale files, a failed stage); str() is one line."""
 
 
+# CPU features that tell machines apart by speed: two 2-core "Intel Xeon Processor" machines here, one with AMX
+# and one a Skylake-SP (6-85-4, AVX-512 only), trained the same cpu-small step in 0.5 and 1.0 s.
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
+
+
 def machine() -> dict:
+    """Where a record was made: CPU name, x86 family/model/stepping and the SPEED_FLAGS it has, cores, software."""
     import torch
-    cpu = platform.processor() or platform.machine()
+    cpu, ident, flags = platform.processor() or platform.machine(), {}, set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+            key, _, value = (part.strip() for part in line.partition(":"))
+            if key == "model name":
+                cpu = value
+            elif key in ("cpu family", "model", "stepping"):
+                ident[key.replace("cpu ", "")] = value
+            elif key == "flags":
+                flags = set(value.split())
+                break               # the first processor's block is enough
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "os": platform.platform(terse=True),
+    return {"cpu": cpu, "cpu_id": "-".join(ident.get(k, "?") for k in ("family", "model", "stepping")) if ident else None,
+            "cpu_flags": [f for f in SPEED_FLAGS if f in flags], "cores": os.cpu_count(),
+            "os": platform.platform(terse=True),
             "python": platform.python_version(), "torch": torch.__version__,
             "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}

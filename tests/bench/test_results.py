@@ -251,3 +251,29 @@ def test_goal_lines_call_equal_success_level_despite_rounding():
     assert "assembly: FlowPolicy 81.7% is at least as high as the DDIM baseline's 81.7%" in "\n".join(_goal_lines(res, ["assembly"]))
     res[Run("assembly", "flowpolicy")] = {"success_mean": 0.8}
     assert "assembly: FlowPolicy 80.0% is below the DDIM baseline's 81.7%" in "\n".join(_goal_lines(res, ["assembly"]))
+
+
+def test_records_name_the_cpu_and_the_report_splits_runs_by_machine(pipeline, tmp_path):
+    from flowpolicy.bench.results_stages import SPEED_FLAGS
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    m = rec["machine"]
+    assert set(m["cpu_flags"]) <= set(SPEED_FLAGS)
+    if Path("/proc/cpuinfo").exists() and "model\t" in Path("/proc/cpuinfo").read_text():   # x86 Linux
+        assert len(m["cpu_id"].split("-")) == 3
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "door-open__flowpolicy__s0.json").write_text(json.dumps(rec))
+    other = dict(rec, train_seed=1, machine=dict(m, cpu_id="6-143-8", cpu_flags=["avx2", "amx_bf16"]))
+    other["train_seconds"] = 2 * rec["train_seconds"]
+    (docs / "door-open__flowpolicy__s1.json").write_text(json.dumps(other))
+    argv = ["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"), "--report-only",
+            "--ship", "none"]
+    assert results.main(argv) == 0
+    text = (tmp_path / "R.md").read_text()
+    lines = text.split("## Machine", 1)[1].strip().splitlines()
+    assert len(lines) == 2 and "(x86 family-model-stepping 6-143-8; avx2, amx_bf16; no avx512f, " in lines[1]
+    assert all(": 1 run(s), training at " in line for line in lines)
+    assert "They trained on more than one machine" in text
+    (docs / "door-open__flowpolicy__s1.json").unlink()
+    assert results.main(argv) == 0
+    assert "more than one machine" not in (tmp_path / "R.md").read_text()
