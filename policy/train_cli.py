@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "policy and record the success rate (the paper's top-5 protocol figure; default 0: off)")
     p.add_argument("--rollout-seed", type=int, default=0, help="environment seed of those episodes (default 0)")
     p.add_argument("--rollout-max-steps", type=int, help="steps per rollout episode (default: the task family's)")
+    # the choices are sim_worker.train_rollouts.ROLLOUT_LAYOUTS, not imported here because importing
+    # sim_worker picks a GL backend; a test keeps the two equal
     p.add_argument("--rollout-layouts", choices=["eval", "validation"], default="eval",
                    help="layout stream of those episodes: eval (default, the paper's protocol) or validation "
                         "(a stream of its own, for choosing settings without touching the evaluation episodes)")

@@ -10,8 +10,13 @@ from flowpolicy.policy.checkpoint import load_checkpoint
 from flowpolicy.policy.config import PolicySpec
 from flowpolicy.sim_worker.local_policy import LocalPolicy
 from flowpolicy.sim_worker.runner import run_episodes
-from flowpolicy.sim_worker.train_rollouts import rollout_hook, top_k_mean
+from flowpolicy.sim_worker.train_rollouts import ROLLOUT_LAYOUTS, rollout_hook, top_k_mean
 from tests.helpers import make_toy_dataset
+
+
+def test_fp_train_offers_exactly_the_rollout_layout_streams():
+    action = next(a for a in train_cli.build_parser()._actions if a.dest == "rollout_layouts")
+    assert tuple(action.choices) == ROLLOUT_LAYOUTS and action.default in ROLLOUT_LAYOUTS
 
 
 def test_top_k_mean_takes_the_best_k_recorded_rates():
