@@ -187,7 +187,7 @@ NEXT = NextMatrix(
            "learning-rate schedule and evaluation episodes; the expert rows are copies). Its first six runs trained "
            "in 13.7-17.1 min each on a 2-core machine with AMX, within the ~20-minute cap; on a 2-core Skylake-SP "
            "(x86 6-85-4, AVX-512 without AMX) the door-open runs trained at about half that speed, in 33-37 min, "
-           "over the cap (the Machine section of `runs/results-2000/RESULTS.md` gives each machine's speed)."),
+           "over the cap (each machine's speed is given below)."),
 )
 
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".

@@ -128,6 +128,29 @@ def _machine_key(rec: dict) -> str:
     return json.dumps([m.get("cpu"), m.get("cpu_id"), m.get("cpu_flags")])
 
 
+def _machine_lines(results: dict[Run, dict]) -> list[str]:
+    """One line per kind of machine the records ran on, with its runs' training speed."""
+    machines: dict[str, list[dict]] = {}
+    for rec in results.values():
+        machines.setdefault(_machine_key(rec), []).append(rec)
+    lines = []
+    for recs in machines.values():
+        m = recs[0]["machine"]
+        if m.get("cpu_id"):
+            lacks = [f for f in SPEED_FLAGS if f not in m["cpu_flags"]]
+            ident = (f" (x86 family-model-stepping {m['cpu_id']}; {', '.join(m['cpu_flags']) or 'none'}"
+                     + (f"; no {', '.join(lacks)}" if lacks else "") + ")")
+        else:
+            ident = " (CPU model and flags not recorded)"
+        rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
+        speed = f", training at {_rate_range(rates)} steps/s" if rates else ""
+        lines.append(f"- {m['cpu']}{ident}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
+                     f"GPU: {m['gpu'] or 'none'}: {len(recs)} run(s){speed}. The machine was shared with other jobs "
+                     "while these runs trained and evaluated, so training times and latencies are upper bounds of "
+                     "what it does idle.")
+    return lines
+
+
 def _summary_lines(results: dict[Run, dict], experts: dict[str, dict], tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert."""
     import numpy as np
@@ -233,14 +256,16 @@ def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list
     if not runs:
         return []
     done = sum(r in runs for r in DECLARED)
-    return [f"## Next matrix: {NEXT.title}", "",
-            f"{NEXT.about} {done} of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` runs "
-            f"the rest (resumable) and rebuilds this section. Its result JSONs are in "
-            f"`{os.path.relpath(nxt.docs, lay.report.parent)}/`, their rows and commands in its own report "
-            f"(`{nxt.report}`, rebuilt by the same command).", ""] + _summary_lines(runs, experts, tasks) + [
-            "", "Against the goal, at this budget:", ""] + _goal_lines(runs, tasks) + [
-            "", "The same tasks in both matrices (success %, fixed final checkpoint, mean over the training seeds "
-            f"both ran; this matrix: {NEXT.settings().steps} steps, earlier: {Settings().steps}):", ""] + _versus_lines(runs, results, tasks) + [""]
+    intro = (f"{NEXT.about} {done} of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` "
+             f"runs the rest (resumable) and rebuilds this section. Its result JSONs are in "
+             f"`{os.path.relpath(nxt.docs, lay.report.parent)}/`, their rows and commands in its own report "
+             f"(`{nxt.report}`, rebuilt by the same command).")
+    versus = ("The same tasks in both matrices (success %, fixed final checkpoint, mean over the training seeds both "
+              f"ran; this matrix: {NEXT.settings().steps} steps, earlier: {Settings().steps}):")
+    return ([f"## Next matrix: {NEXT.title}", "", intro, ""] + _summary_lines(runs, experts, tasks)
+            + ["", "Against the goal, at this budget:", ""] + _goal_lines(runs, tasks)
+            + ["", versus, ""] + _versus_lines(runs, results, tasks)
+            + ["", "Its runs trained on:", ""] + _machine_lines(runs) + [""])
 
 
 def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None,
@@ -366,23 +391,8 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
         out += [f"**{r.label}**", "```", c["collect"], c["train"], c["eval"], "```"]
     for task in sorted(experts):
         out += [f"**{task}/expert**", "```", *experts[task]["commands"]["eval"], "```"]
-    machines: dict[str, list[dict]] = {}
-    for rec in results.values():
-        machines.setdefault(_machine_key(rec), []).append(rec)
-    if machines:
-        out += ["", "## Machine", ""]
-        for recs in machines.values():
-            m = recs[0]["machine"]
-            lacks = [f for f in SPEED_FLAGS if f not in m.get("cpu_flags", [])]
-            ident = (f" (x86 family-model-stepping {m['cpu_id']}; {', '.join(m['cpu_flags']) or 'none of ' + ', '.join(lacks)}"
-                     + (f"; no {', '.join(lacks)}" if lacks and m["cpu_flags"] else "") + ")"
-                     if m.get("cpu_id") else " (CPU model and flags not recorded)")
-            rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
-            speed = f", training at {_rate_range(rates)} steps/s" if rates else ""
-            out.append(f"- {m['cpu']}{ident}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
-                       f"GPU: {m['gpu'] or 'none'}: {len(recs)} run(s){speed}. The machine was shared with other jobs "
-                       "while these runs trained and evaluated, so training times and latencies are upper bounds of "
-                       "what it does idle.")
+    if results:
+        out += ["", "## Machine", ""] + _machine_lines(results)
     lay.report.parent.mkdir(parents=True, exist_ok=True)
     lay.report.write_text("\n".join(out) + "\n")
     return lay.report

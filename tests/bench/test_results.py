@@ -210,6 +210,7 @@ def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp
     rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
     assert f"| door-open | {100 * rec['success_mean']:.1f} | pending |" in nxt
     assert f"1 of its {len(DECLARED)} declared runs have finished; `fp-bench results --next` runs the rest" in nxt
+    assert f"Its runs trained on:\n\n- {rec['machine']['cpu']} " in nxt and ": 1 run(s), training at " in nxt
 
 
 def test_next_matrix_report_lists_its_pending_runs_with_next(pipeline, tmp_path, monkeypatch):
