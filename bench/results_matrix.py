@@ -186,7 +186,7 @@ NEXT = NextMatrix(
            "(`threads` 2) and evaluated every 250 steps; everything else as above (the same demos, network, "
            "learning-rate schedule and evaluation episodes; the expert rows are copies). Its first six runs trained "
            "in 13.7-17.1 min each on a 2-core machine with AMX, within the ~20-minute cap; on a 2-core Skylake-SP "
-           "(x86 6-85-4, AVX-512 without AMX) the door-open runs trained at about half that speed, in 33-37 min, "
+           "(x86 6-85-4, AVX-512 without AMX) the next three trained at about half that speed, in 33-37 min, "
            "over the cap (each machine's speed is given below)."),
 )
 
