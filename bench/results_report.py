@@ -108,18 +108,22 @@ def _crop_clause(results: dict[Run, dict]) -> str:
             f"plane (z = 0) {'kept' if keeps_table(crop) else 'dropped'}")
 
 
-def _rate_range(rates: list[float]) -> str:
+def _rate_range(recs) -> str:
+    """The training speeds (steps/s) of these records, "lo-hi" or one figure; "" when none was recorded."""
+    rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
+    if not rates:
+        return ""
     lo, hi = f"{min(rates):.2f}", f"{max(rates):.2f}"
     return lo if lo == hi else f"{lo}-{hi}"
 
 
 def _speed_clause(results: dict[Run, dict], s: Settings) -> str:
     """The training speed the records show (one-thread runs shared the machine, so their range is wide)."""
-    rates = [rec["steps"] / rec["train_seconds"] for rec in results.values() if rec.get("train_seconds")]
+    rates = _rate_range(results.values())
     if not rates:
         return ""
     how = "two or more side by side on the 2 cores" if s.threads == 1 else "one at a time"
-    return f": the runs below trained at {_rate_range(rates)} steps/s, {how}"
+    return f": the runs below trained at {rates} steps/s, {how}"
 
 
 def _machine_key(rec: dict) -> str:
@@ -142,8 +146,8 @@ def _machine_lines(results: dict[Run, dict]) -> list[str]:
                      + (f"; no {', '.join(lacks)}" if lacks else "") + ")")
         else:
             ident = " (CPU model and flags not recorded)"
-        rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
-        speed = f", training at {_rate_range(rates)} steps/s" if rates else ""
+        rates = _rate_range(recs)
+        speed = f", training at {rates} steps/s" if rates else ""
         lines.append(f"- {m['cpu']}{ident}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
                      f"GPU: {m['gpu'] or 'none'}: {len(recs)} run(s){speed}. The machine was shared with other jobs "
                      "while these runs trained and evaluated, so training times and latencies are upper bounds of "
