@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields
 import time
+from dataclasses import fields
 from pathlib import Path
 
 from .results_matrix import DECLARED, NEXT, SHIPPED, Layout, Run, Settings, parse_run, with_overrides
