@@ -173,7 +173,7 @@ class NextMatrix:
 
 # Twice the step budget. Assembly is budget-bound for both methods (findings below) and FlowPolicy's held-out
 # MSE was still falling at step 1000 in every run. The ~20-minute cap is per run, so each run trains alone on
-# both cores (2000 steps in 13.7-17.1 min on the 2-core machine with AMX; 20-23 min per run with its rollouts and
+# both cores (2000 steps in 12.3-17.1 min on the 2-core machine with AMX; 20-23 min per run with its rollouts and
 # evaluation; twice that on a 2-core Skylake-SP) instead of side by side on one core each (26-27 min for the
 # 2000-step assembly probes on the AMX machine); eval_every doubles
 # to keep the declared matrix's 8 evaluation points (and 80 in-training rollout episodes). Same demos (its
@@ -184,10 +184,10 @@ NEXT = NextMatrix(
     title="twice the budget (2000 steps), in progress",
     about=("The declared runs at 2000 optimizer steps instead of 1000, each training alone with 2 torch threads "
            "(`threads` 2) and evaluated every 250 steps; everything else as above (the same demos, network, "
-           "learning-rate schedule and evaluation episodes; the expert rows are copies). Its first six runs trained "
-           "in 13.7-17.1 min each on a 2-core machine with AMX, within the ~20-minute cap; on a 2-core Skylake-SP "
-           "(x86 6-85-4, AVX-512 without AMX) the next three trained at about half that speed, in 33-37 min, "
-           "over the cap (each machine's speed is given below)."),
+           "learning-rate schedule and evaluation episodes; the expert rows are copies). On a 2-core machine with "
+           "AMX its runs train within the ~20-minute cap; on a 2-core Skylake-SP (x86 6-85-4, AVX-512 without "
+           "AMX) at about half that speed, over the cap (each machine's speed and minutes per run are given "
+           "below)."),
 )
 
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".

@@ -108,13 +108,22 @@ def _crop_clause(results: dict[Run, dict]) -> str:
             f"plane (z = 0) {'kept' if keeps_table(crop) else 'dropped'}")
 
 
-def _rate_range(recs) -> str:
-    """The training speeds (steps/s) of these records, "lo-hi" or one figure; "" when none was recorded."""
-    rates = [rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")]
-    if not rates:
+def _span(values: list[float], digits: int) -> str:
+    """"lo-hi" of these figures, or one figure when they round alike; "" when there are none."""
+    if not values:
         return ""
-    lo, hi = f"{min(rates):.2f}", f"{max(rates):.2f}"
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
     return lo if lo == hi else f"{lo}-{hi}"
+
+
+def _rate_range(recs) -> str:
+    """The training speeds (steps/s) of these records; "" when none was recorded."""
+    return _span([rec["steps"] / rec["train_seconds"] for rec in recs if rec.get("train_seconds")], 2)
+
+
+def _minutes_range(recs) -> str:
+    """The training minutes per run of these records; "" when none was recorded."""
+    return _span([rec["train_seconds"] / 60 for rec in recs if rec.get("train_seconds")], 1)
 
 
 def _speed_clause(results: dict[Run, dict], s: Settings) -> str:
@@ -147,7 +156,7 @@ def _machine_lines(results: dict[Run, dict]) -> list[str]:
         else:
             ident = " (CPU model and flags not recorded)"
         rates = _rate_range(recs)
-        speed = f", training at {rates} steps/s" if rates else ""
+        speed = f", training at {rates} steps/s ({_minutes_range(recs)} min per run)" if rates else ""
         lines.append(f"- {m['cpu']}{ident}, {m['cores']} cores, {m['os']}, Python {m['python']}, torch {m['torch']}, "
                      f"GPU: {m['gpu'] or 'none'}: {len(recs)} run(s){speed}. The machine was shared with other jobs "
                      "while these runs trained and evaluated, so training times and latencies are upper bounds of "

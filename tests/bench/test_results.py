@@ -274,6 +274,8 @@ def test_records_name_the_cpu_and_the_report_splits_runs_by_machine(pipeline, tm
     lines = text.split("## Machine", 1)[1].strip().splitlines()
     assert len(lines) == 2 and "(x86 family-model-stepping 6-143-8; avx2, amx_bf16; no avx512f, " in lines[1]
     assert all(": 1 run(s), training at " in line for line in lines)
+    minutes = [float(line.split(" min per run")[0].rsplit("(", 1)[1]) for line in lines]
+    assert minutes[1] == pytest.approx(2 * minutes[0], abs=0.1)   # the second machine's run took twice as long
     assert "They trained on more than one machine" in text
     (docs / "door-open__flowpolicy__s1.json").unlink()
     assert results.main(argv) == 0
