@@ -109,7 +109,7 @@ def _crop_clause(results: dict[Run, dict]) -> str:
 
 
 def _span(values: list[float], digits: int) -> str:
-    """"lo-hi" of these figures, or one figure when they round alike; "" when there are none."""
+    """The span of these figures as "lo-hi", or one figure when they round alike; "" when there are none."""
     if not values:
         return ""
     lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
