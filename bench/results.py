@@ -124,12 +124,15 @@ def main(argv: list[str] | None = None) -> int:
                     log(f"{r.label}: another process is working on it ({lock.path}); skipped")
                     continue
                 try:
-                    log(f"== {r.label}")
+                    # The wall clock in the log says how long a whole run takes (collect, train, evaluate).
+                    log(f"== {r.label} (started {time.strftime('%H:%M', time.gmtime())} UTC)")
+                    t0 = time.monotonic()
                     header = ensure_trained(r, s, lay, log)
                     summary = ensure_evaluated(r, s, lay, log)
                     res = record_run(r, s, lay, header, summary)
                     log(f"{r.label}: success {res['success_mean']:.3f} +- {res['success_std']:.3f} "
-                        f"({res['successes']}/{res['episodes']}), {res['train_seconds']:.0f} s training")
+                        f"({res['successes']}/{res['episodes']}), {res['train_seconds']:.0f} s training, "
+                        f"{(time.monotonic() - t0) / 60:.1f} min in all")
                 finally:
                     lock.release()
                 expert_lock = RunLock(lay.expert_result(r.task))

@@ -5,8 +5,11 @@ assertions; success figures are checked against the env's per-episode flags, nev
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -28,8 +31,18 @@ def _args(root, *extra):
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("results")
-    assert results.main(_args(root, "--runs", RUN)) == 0
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert results.main(_args(root, "--runs", RUN)) == 0
+    (root / "log.txt").write_text(out.getvalue())
     return root
+
+
+def test_log_says_when_each_run_started_and_how_long_it_took(pipeline):
+    log = (pipeline / "log.txt").read_text()
+    assert re.search(rf"^== {RUN} \(started \d\d:\d\d UTC\)$", log, re.M)
+    took = re.search(rf"^{RUN}: success .* s training, (\d+\.\d) min in all$", log, re.M)
+    assert took and float(took.group(1)) > 0
 
 
 def test_result_json_matches_the_env_episodes(pipeline):
