@@ -173,7 +173,7 @@ class NextMatrix:
 
 # Twice the step budget. Assembly is budget-bound for both methods (findings below) and FlowPolicy's held-out
 # MSE was still falling at step 1000 in every run. The ~20-minute cap is per run, so each run trains alone on
-# both cores (2000 steps in 12.3-17.1 min on the 2-core machine with AMX; 20-23 min per run with its rollouts and
+# both cores (2000 steps in 11.8-17.1 min on the 2-core machine with AMX; 16-23 min per run with its rollouts and
 # evaluation; twice that on a 2-core Skylake-SP) instead of side by side on one core each (26-27 min for the
 # 2000-step assembly probes on the AMX machine); eval_every doubles
 # to keep the declared matrix's 8 evaluation points (and 80 in-training rollout episodes). Same demos (its
