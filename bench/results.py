@@ -4,7 +4,7 @@
     fp-bench results --list               # the matrix and what is done / pending
     fp-bench results --runs door-open/flowpolicy/s0 --runs door-open/ddim/s0
     fp-bench results --report-only        # rebuild docs/RESULTS.md and its plot from docs/results/*.json
-    fp-bench results --next               # the same for the next matrix (NEXT: 2000 steps), beside it
+    fp-bench results --next               # the same for the next matrix (NEXT, when one is declared), beside it
 
 Each stage calls the project's own command (fp-collect, fp-train, fp-eval, expert_check) with the argv
 that docs/RESULTS.md prints, and is skipped when its output already exists; an interrupted training
@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {k: getattr(args, k) for k in SETTINGS}
         main_lay = Layout(Path(args.work or WORK), Path(args.docs or DOCS), Path(args.report or REPORT))
         if args.next:
+            if NEXT is None:
+                raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
+                                 "the declared matrix runs without --next")
             given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *SETTINGS)
                      if getattr(args, k) is not None]
             if given:

@@ -25,9 +25,10 @@ METHODS = ("flowpolicy", "ddim")
 # training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3
 # instead of the reference's 1e-4 cut the held-out MSE of FlowPolicy from 0.090 to 0.036 (5e-4: 0.044) and
 # of DDIM from 0.011 to 0.006. The reference's lr 1e-4 with 500 warm-up steps is made for ~45k steps; this
-# CPU budget is 1k. Success on the validation layouts later showed this choice wrong on table-kept clouds
+# CPU budget is 1-2k. Success on the validation layouts later showed this choice wrong on table-kept clouds
 # (ARCHIVES below); the matrix keeps it so that each matrix differs from the one before it in one setting, the
-# one its probes were made at: the crop (hammer, crop5mm), then delta_t (hammer and drawer-open, dt0.25).
+# one its probes were made at: the crop (hammer, crop5mm), then delta_t (hammer and drawer-open, dt0.25),
+# then the step budget.
 LR = 1e-3
 WARMUP = 200
 
@@ -42,11 +43,21 @@ WARMUP = 200
 DELTA_T = 0.25
 
 
+# The step budget. At 1000 steps (the archived matrix) assembly was budget-bound for both methods and
+# FlowPolicy's held-out MSE was still falling in every run; 2000 steps lifted both methods (FINDINGS). The
+# ~20-minute cap is per run, so each run trains alone on both cores (2 torch threads) instead of side by side
+# on one core each (26-27 min for the 2000-step assembly probes): 2000 steps take 11.8-17.1 min on a 2-core
+# machine with AMX (x86 6-167-1), 16-23 min per run with its rollouts and evaluation, but about twice that on
+# a 2-core Skylake-SP (6-85-4: 33-37 min), over the cap there (the report's Machine section gives each
+# machine's speed). eval_every doubled with the budget, keeping 8 evaluation points (80 rollout episodes).
+STEPS = 2000
+
+
 @dataclass(frozen=True)
 class Settings:
     """What every run of one matrix shares: the same data, network, budget and evaluation episodes."""
     preset: str = "cpu-small"
-    steps: int = 1000
+    steps: int = STEPS
     batch_size: int = 64
     n_points: int = 512
     demos: int = 10                  # training demos; one more episode is collected and held out (learning curve)
@@ -54,8 +65,8 @@ class Settings:
     eval_seeds: tuple[int, ...] = (0, 1, 2)
     episodes: int = 20               # per evaluation seed
     max_steps: int | None = None     # episode length (None: the task family's, 200 for Metaworld)
-    eval_every: int = 125            # held-out action-MSE points of the learning curve (and rollouts)
-    threads: int = 1                  # runs go side by side on a shared CPU: one intra-op thread each
+    eval_every: int = 250            # held-out action-MSE points of the learning curve (and rollouts): 8 per run
+    threads: int = 2                 # each run trains alone on both cores (STEPS)
     lr: float = LR
     warmup: int = WARMUP
     rollout_episodes: int = 10       # simulator episodes at each eval point (the paper's top-5 figure); 0: none
@@ -110,88 +121,19 @@ DECLARED: tuple[Run, ...] = (
     # A second training seed where one seed leaves the two methods' gap in doubt (hammer's validation probes
     # at delta_t 0.25 moved from 65% to 92.5% between training seeds 0 and 1).
     *(Run(t, m, 1) for t in ("hammer", "drawer-open", "assembly") for m in METHODS),
-    # A third seed there: the second moved single runs by up to 28 points (hammer FlowPolicy 53.3 -> 81.7).
+    # A third seed there: at 1000 steps the second moved single runs by up to 28 points (hammer FlowPolicy
+    # 53.3 -> 81.7).
     *(Run(t, m, 2) for t in ("hammer", "drawer-open", "assembly") for m in METHODS),
 )
 
-# Shipped checkpoints: run -> path under the repository root (EMA weights only, <= 20 MB).
-SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 0): "checkpoints/door-open.pt"}
+# Shipped checkpoints: run -> path under the repository root (EMA weights only, <= 20 MB). Door-open
+# FlowPolicy scored 60/60 at training seeds 0 and 1 and 58/60 at seed 2; seed 1 is shipped.
+SHIPPED: dict[Run, str] = {Run("door-open", "flowpolicy", 1): "checkpoints/door-open.pt"}
 
 
-# Earlier matrices kept for comparison: folder under the docs folder -> (title, what differed and what it
-# showed). The report shows their summary tables below the current one.
-ARCHIVES: dict[str, tuple[str, str]] = {
-    "dt0.01": ("FlowPolicy at the reference's delta_t 0.01", (
-        "The same data (table-free clouds), network, budget and evaluation episodes as the matrix above, with "
-        "FlowPolicy trained at the reference's consistency time gap, delta_t 0.01; its DDIM and expert rows are "
-        "the same runs as above (copies). What it showed: dropping the table plane from the clouds (against the "
-        "table-kept matrix below) raised the mean success of FlowPolicy from 49.8% to 59.4% and of DDIM from 50.4% "
-        "to 80.0%; DDIM-10 then led on assembly, drawer-open and hammer (33.3 / 98.3 / 70.0 against 16.7 / 55.0 / "
-        "31.7), FlowPolicy's held-out action MSE was 2.3-4.7x DDIM's on every task and its in-training rollouts "
-        "trailed DDIM's from the first evaluation points. Its checkpoints were trained before delta_t was a "
-        "matrix setting: their recorded fp-train commands carry no `--delta-t` (fp-train's default, 0.01).")),
-    "table-kept": ("the table plane kept in the clouds", (
-        "The same settings, data seeds, network, budget and evaluation episodes as the delta_t 0.01 matrix above, "
-        "but the datasets were collected with the crop's floor at z = -0.01, below the table top, so that 55-65% of the "
-        "512 sampled points lay on the table plane. What it showed: its lr 1e-3 had been chosen on held-out "
-        "action MSE and was wrong for success (on the validation layouts lr 1e-4 for 1500 steps did better on "
-        "door-open and drawer-open for both methods); training seeds moved a validation probe by up to 37 "
-        "points (drawer-open FlowPolicy 62.5 -> 100), more than delta_t 0.1 / 0.25 or the stop-gradient target "
-        "did; both methods failed assembly and hammer; FlowPolicy's drawer-open failures sat at the ends of the "
-        "drawer's position range, on the demo layouts too. Its recorded fp-collect commands (and those of the "
-        "probes marked \"table in cloud\") predate the crop change: they reproduce its data with "
-        "`--crop=-0.6,0.6,0.3,1.0,-0.01,0.6` added.")),
-    "lr1e-4": ("the reference learning rate (lr 1e-4)", (
-        "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
-        "rollouts; otherwise the same data as the table-kept matrix (the table plane in the clouds; the same "
-        "`--crop` reproduces it), network, "
-        "batch and evaluation episodes. Its recorded episodes showed "
-        "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
-        "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
-        "FlowPolicy with twice the budget (3000 steps, `docs/results/diagnostics/`) reached 5.0%. Its door-open DDIM "
-        "run started with a 3000-step budget and was resumed after its step-500 checkpoint with --steps 1500.")),
-}
-
-
-@dataclass(frozen=True)
-class NextMatrix:
-    """A matrix run beside the declared one, in its own folders, so that the declared table stays whole until
-    the new one has every row (then it becomes the declared matrix and the old one an archive)."""
-    folder: str                     # its result JSONs: <docs>/<folder>/
-    work: str
-    report: str                     # its own report (not committed; the declared report shows a summary)
-    overrides: dict                 # its settings: the declared matrix's with these changed
-    title: str
-    about: str
-
-    def settings(self) -> Settings:
-        return replace(Settings(), **self.overrides)
-
-    def layout(self, docs: Path) -> Layout:
-        return Layout(Path(self.work), docs / self.folder, Path(self.report))
-
-
-# Twice the step budget. Assembly is budget-bound for both methods (findings below) and FlowPolicy's held-out
-# MSE was still falling at step 1000 in every run. The ~20-minute cap is per run, so each run trains alone on
-# both cores (2000 steps in 11.8-17.1 min on the 2-core machine with AMX; 16-23 min per run with its rollouts and
-# evaluation; twice that on a 2-core Skylake-SP) instead of side by side on one core each (26-27 min for the
-# 2000-step assembly probes on the AMX machine); eval_every doubles
-# to keep the declared matrix's 8 evaluation points (and 80 in-training rollout episodes). Same demos (its
-# data folder may be a link to the declared matrix's), network, lr schedule and evaluation episodes.
-NEXT = NextMatrix(
-    folder="steps2000", work="runs/results-2000", report="runs/results-2000/RESULTS.md",
-    overrides={"steps": 2000, "eval_every": 250, "threads": 2},
-    title="twice the budget (2000 steps), in progress",
-    about=("The declared runs at 2000 optimizer steps instead of 1000, each training alone with 2 torch threads "
-           "(`threads` 2) and evaluated every 250 steps; everything else as above (the same demos, network, "
-           "learning-rate schedule and evaluation episodes; the expert rows are copies). On a 2-core machine with "
-           "AMX its runs train within the ~20-minute cap; on a 2-core Skylake-SP (x86 6-85-4, AVX-512 without "
-           "AMX) at about half that speed, over the cap (each machine's speed and minutes per run are given "
-           "below)."),
-)
-
-# What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
-FINDINGS: tuple[str, ...] = (
+# What the 1000-step matrix (archived below) showed beyond its numbers, written after its runs when it was the
+# declared matrix; printed under its summary.
+STEPS1000_FINDINGS: tuple[str, ...] = (
     "Training FlowPolicy's consistency pairs 0.25 apart in time instead of the reference's 0.01, the one change "
     "against the delta_t 0.01 matrix (below), raised its mean success at training seed 0 from 59.4% to 72.7% "
     "(assembly 16.7 -> 35.0, drawer-open 55.0 -> 80.0, hammer 31.7 -> 53.3, button-press-wall 96.7 -> 98.3, "
@@ -226,6 +168,103 @@ FINDINGS: tuple[str, ...] = (
     "instead of the paper's two did worse on both (hammer 32.5%, drawer-open 62.5%); and consistency pairs kept "
     "inside their time segment, meeting its end point there as the paper's text has it (`fp-train --pair-limit "
     "segment`), did worse on every point (hammer 50% / 87.5% over seeds 0 / 1, drawer-open 75%).",
+)
+
+
+@dataclass(frozen=True)
+class Archive:
+    """An earlier matrix kept for comparison: its records in <docs>/<folder>/, shown below the current one."""
+    title: str
+    about: str                      # what differed from the matrix above it, and what it showed
+    findings: tuple[str, ...] = ()
+
+
+# Earlier matrices, newest first: folder under the docs folder -> Archive. Each differs from the one above it
+# (the first from the declared matrix) in the setting its about text names; the report compares the two.
+ARCHIVES: dict[str, Archive] = {
+    "steps1000": Archive("the 1000-step budget", (
+        "1000 optimizer steps instead of 2000, evaluated every 125 steps, the runs trained side by side on the 2 "
+        "cores with one torch thread each (`threads` 1); otherwise the same demos, network, learning-rate "
+        "schedule, delta_t 0.25 and evaluation episodes as the matrix above (the expert rows are the same runs). "
+        "Its door-open FlowPolicy seed-0 checkpoint was the shipped one until the matrix above replaced it."),
+        STEPS1000_FINDINGS),
+    "dt0.01": Archive("FlowPolicy at the reference's delta_t 0.01", (
+        "The same data (table-free clouds), network, budget and evaluation episodes as the matrix above, with "
+        "FlowPolicy trained at the reference's consistency time gap, delta_t 0.01; its DDIM and expert rows are "
+        "the same runs as above (copies). What it showed: dropping the table plane from the clouds (against the "
+        "table-kept matrix below) raised the mean success of FlowPolicy from 49.8% to 59.4% and of DDIM from 50.4% "
+        "to 80.0%; DDIM-10 then led on assembly, drawer-open and hammer (33.3 / 98.3 / 70.0 against 16.7 / 55.0 / "
+        "31.7), FlowPolicy's held-out action MSE was 2.3-4.7x DDIM's on every task and its in-training rollouts "
+        "trailed DDIM's from the first evaluation points. Its checkpoints were trained before delta_t was a "
+        "matrix setting: their recorded fp-train commands carry no `--delta-t` (fp-train's default, 0.01).")),
+    "table-kept": Archive("the table plane kept in the clouds", (
+        "The same settings, data seeds, network, budget and evaluation episodes as the delta_t 0.01 matrix above, "
+        "but the datasets were collected with the crop's floor at z = -0.01, below the table top, so that 55-65% of the "
+        "512 sampled points lay on the table plane. What it showed: its lr 1e-3 had been chosen on held-out "
+        "action MSE and was wrong for success (on the validation layouts lr 1e-4 for 1500 steps did better on "
+        "door-open and drawer-open for both methods); training seeds moved a validation probe by up to 37 "
+        "points (drawer-open FlowPolicy 62.5 -> 100), more than delta_t 0.1 / 0.25 or the stop-gradient target "
+        "did; both methods failed assembly and hammer; FlowPolicy's drawer-open failures sat at the ends of the "
+        "drawer's position range, on the demo layouts too. Its recorded fp-collect commands (and those of the "
+        "probes marked \"table in cloud\") predate the crop change: they reproduce its data with "
+        "`--crop=-0.6,0.6,0.3,1.0,-0.01,0.6` added.")),
+    "lr1e-4": Archive("the reference learning rate (lr 1e-4)", (
+        "lr 1e-4 with 500 warm-up steps, 1500 steps, eval every 250, no in-training "
+        "rollouts; otherwise the same data as the table-kept matrix (the table plane in the clouds; the same "
+        "`--crop` reproduces it), network, "
+        "batch and evaluation episodes. Its recorded episodes showed "
+        "the failures: on assembly FlowPolicy grasped and lifted the ring, then carried it past the peg; on hammer "
+        "the gripper went to the handle and on towards the nail box without picking the hammer up; hammer "
+        "FlowPolicy with twice the budget (3000 steps, `docs/results/diagnostics/`) reached 5.0%. Its door-open DDIM "
+        "run started with a 3000-step budget and was resumed after its step-500 checkpoint with --steps 1500.")),
+}
+
+
+@dataclass(frozen=True)
+class NextMatrix:
+    """A matrix run beside the declared one, in its own folders, so that the declared table stays whole until
+    the new one has every row (then it becomes the declared matrix and the old one an archive)."""
+    folder: str                     # its result JSONs: <docs>/<folder>/
+    work: str
+    report: str                     # its own report (not committed; the declared report shows a summary)
+    overrides: dict                 # its settings: the declared matrix's with these changed
+    title: str
+    about: str
+
+    def settings(self) -> Settings:
+        return replace(Settings(), **self.overrides)
+
+    def layout(self, docs: Path) -> Layout:
+        return Layout(Path(self.work), docs / self.folder, Path(self.report))
+
+
+# No next matrix is in progress. To run one beside the declared matrix (its own folders and settings, so
+# the declared table stays whole until the new one has every row), set NEXT to a NextMatrix, e.g.
+#   NextMatrix(folder="steps4000", work="runs/results-4000", report="runs/results-4000/RESULTS.md",
+#              overrides={"steps": 4000, "eval_every": 500}, title="...", about="...")
+NEXT: NextMatrix | None = None
+
+# What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
+FINDINGS: tuple[str, ...] = (
+    "Twice the step budget, the one change against the 1000-step matrix (below), raised the mean success over "
+    "the five tasks, over the training seeds both matrices ran, from 80.8% to 91.8% for FlowPolicy and from 82.7% "
+    "to 91.3% for DDIM-10; most on assembly (FlowPolicy 42.2 -> 73.9 over three seeds, DDIM 34.2 -> 72.5 over "
+    "two) and on FlowPolicy's hammer (73.3 -> 86.1; DDIM 81.7 -> 83.9) and drawer-open (93.3 -> 100). Where "
+    "FlowPolicy trailed DDIM at 1000 steps (drawer-open, hammer), it is now level or ahead.",
+    "Over every finished run the two methods are level: FlowPolicy 91.8% and DDIM 91.3% mean over the five "
+    "tasks. FlowPolicy is at or above DDIM on assembly, button-press-wall, drawer-open and hammer, and 2 episodes "
+    "in 180 behind on door-open (98.9 vs 100). Over the training seeds both ran on assembly (0 and 1; DDIM's "
+    "seed 2 is pending) FlowPolicy has 69.2% and DDIM 72.5%. Training seeds move hammer and drawer-open less than "
+    "at 1000 steps (spread over three seeds: hammer FlowPolicy 8.3 points, DDIM 5.0; at 1000 steps 31.7 and "
+    "18.3), but assembly by up to 26.7 (FlowPolicy 81.7 / 56.7 / 83.3, DDIM 81.7 / 63.3), so gaps there are "
+    "within training-seed noise.",
+    "Assembly stays the weakest task for both (the expert: 100%). FlowPolicy's held-out action MSE there halved "
+    "between steps 1000 and 2000 in all three runs (2.03-2.14x), DDIM's moved 0.95-1.26x, so FlowPolicy is still "
+    "budget-bound on it; a longer budget does not fit the ~20-minute cap of these 2-core CPUs.",
+    "FlowPolicy answers in 5.9-9.1 ms per call against DDIM's 33.2-44.3 ms on the AMX machine (p50, batch 1, 1 "
+    "thread; medians 7.7 and 37.2 ms, 4.8x) at the same success; the Every run table has each run's figure. "
+    "Trained alone on both cores, 2000 steps took 11.8-15.1 min per run there and 32.6-36.6 min on the Skylake-SP "
+    "(3 runs), over the ~20-minute cap.",
 )
 
 # What happened to a run that its JSON does not say; printed under the table.

@@ -209,15 +209,17 @@ def _protocol_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
     return lines
 
 
-def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: list[str]) -> list[str]:
-    """Per task and method: this matrix's success beside an earlier matrix's, and the change, over the training
+def _versus_lines(current: dict[Run, dict], earlier: dict[Run, dict], tasks: list[str],
+                  names: tuple[str, str] = ("this matrix", "earlier")) -> list[str]:
+    """Per task and method: one matrix's success beside an earlier one's, and the change, over the training
     seeds both ran (a seed only one of them has would otherwise pass for a change of setting)."""
     import numpy as np
 
     def by_seed(results, task, method):
         return {r.seed: rec["success_mean"] for r, rec in results.items() if (r.task, r.method) == (task, method)}
 
-    lines = ["| task | FlowPolicy: this matrix / earlier | DDIM: this matrix / earlier |", "|---|---|---|"]
+    now_name, before_name = names
+    lines = [f"| task | FlowPolicy: {now_name} / {before_name} | DDIM: {now_name} / {before_name} |", "|---|---|---|"]
     for task in tasks:
         cells = []
         for method in ("flowpolicy", "ddim"):
@@ -264,6 +266,8 @@ def _goal_lines(results: dict[Run, dict], tasks: list[str]) -> list[str]:
 
 def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list[str]:
     """The next matrix (NEXT) in the declared report: what has finished, beside the declared runs."""
+    if NEXT is None:
+        return []
     nxt = NEXT.layout(lay.docs)
     runs, experts = load_results(nxt.docs)
     if not runs:
@@ -342,15 +346,20 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
                 f"is a JSON in `{os.path.relpath(lay.docs / 'probes', lay.report.parent)}/` with its exact commands.",
                 ""] + probe_lines(probes) + [""]
     out += _next_lines(lay, results, tasks)
-    for folder, (title, about) in ARCHIVES.items():
+    above = results             # each archive is compared with the matrix above it: one change of setting apart
+    for folder, archive in ARCHIVES.items():
         old_runs, old_experts = load_results(lay.docs / folder)
         if old_runs:
-            out += [f"## Earlier matrix: {title}", "", f"{about} Its result JSONs are in "
+            out += [f"## Earlier matrix: {archive.title}", "", f"{archive.about} Its result JSONs are in "
                     f"`{os.path.relpath(lay.docs / folder, lay.report.parent)}/`.", ""]
             out += _summary_lines(old_runs, old_experts, tasks) + [""]
-            out += ["The same tasks in both matrices (success %, fixed final checkpoint, mean over the training "
-                    "seeds both ran):",
-                    ""] + _versus_lines(results, old_runs, tasks) + [""]
+            out += ["The same tasks in the matrix above and in this one (success %, fixed final checkpoint, mean over "
+                    "the training seeds both ran):",
+                    ""] + _versus_lines(above, old_runs, tasks, ("above", "this one")) + [""]
+            if archive.findings:
+                out += ["What it showed beyond its numbers, written when it was the declared matrix:", ""]
+                out += [f"- {f}" for f in archive.findings] + [""]
+            above = old_runs
     out += ["## Every run", "",
             "| task | method | train seed | NFE | success % (mean +- std over env seeds) | per env seed | "
             "inference ms (p50) | training time | steps | held-out action MSE (last) | top-5 protocol % |",

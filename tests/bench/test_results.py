@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 from flowpolicy.bench import results
-from flowpolicy.bench.results_matrix import DECLARED, DELTA_T, NEXT, Layout, Run, Settings, parse_run, train_argv
+from flowpolicy.bench import results_matrix, results_report
+from flowpolicy.bench.results_matrix import (ARCHIVES, DECLARED, DELTA_T, Layout, NextMatrix, Run, Settings, parse_run,
+                                            train_argv)
 from flowpolicy.sim_worker.observation import ObsConfig
 
 TINY = ["--preset", "tiny", "--steps", "10", "--demos", "2", "--episodes", "1", "--eval-seeds", "0,1",
@@ -211,14 +213,25 @@ def test_archive_comparison_uses_the_training_seeds_both_matrices_ran():
     assert _versus_lines(current, earlier, ["hammer"])[-1] == "| hammer | 50.0 / 30.0 (+20.0) | - |"
 
 
-def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp_path):
+@pytest.fixture
+def next_matrix(monkeypatch):
+    """A next matrix declared for the test (the declared one may have none in progress)."""
+    nxt = NextMatrix(folder="steps4000", work="runs/results-4000", report="runs/results-4000/RESULTS.md",
+                     overrides={"steps": 4000, "eval_every": 500}, title="twice the budget, in progress",
+                     about="The declared runs at 4000 steps.")
+    for module in (results_matrix, results, results_report):
+        monkeypatch.setattr(module, "NEXT", nxt)
+    return nxt
+
+
+def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp_path, next_matrix):
     docs = tmp_path / "docs"
-    (docs / NEXT.folder).mkdir(parents=True)
+    (docs / next_matrix.folder).mkdir(parents=True)
     for name in ("door-open__flowpolicy__s0.json", "door-open__expert.json"):
-        (docs / NEXT.folder / name).write_text((pipeline / "docs" / name).read_text())
+        (docs / next_matrix.folder / name).write_text((pipeline / "docs" / name).read_text())
     assert results.main(["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"),
                          "--report-only", "--ship", "none"]) == 0
-    current, nxt = (tmp_path / "R.md").read_text().split(f"## Next matrix: {NEXT.title}")
+    current, nxt = (tmp_path / "R.md").read_text().split(f"## Next matrix: {next_matrix.title}")
     assert "| door-open | pending | pending |" in current      # the next matrix is not counted as a current result
     rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
     assert f"| door-open | {100 * rec['success_mean']:.1f} | pending |" in nxt
@@ -226,35 +239,65 @@ def test_report_summarises_the_next_matrix_beside_the_declared_one(pipeline, tmp
     assert f"Its runs trained on:\n\n- {rec['machine']['cpu']} " in nxt and ": 1 run(s), training at " in nxt
 
 
-def test_next_matrix_report_lists_its_pending_runs_with_next(pipeline, tmp_path, monkeypatch):
+def test_next_matrix_report_lists_its_pending_runs_with_next(pipeline, tmp_path, monkeypatch, next_matrix):
     monkeypatch.chdir(tmp_path)                 # NEXT's work folder and report are relative paths
-    (tmp_path / "docs" / "results" / NEXT.folder).mkdir(parents=True)
+    (tmp_path / "docs" / "results" / next_matrix.folder).mkdir(parents=True)
     name = "door-open__flowpolicy__s0.json"
-    (tmp_path / "docs" / "results" / NEXT.folder / name).write_text((pipeline / "docs" / name).read_text())
+    (tmp_path / "docs" / "results" / next_matrix.folder / name).write_text((pipeline / "docs" / name).read_text())
     assert results.main(["--next", "--report-only"]) == 0
-    text = (tmp_path / NEXT.report).read_text()
+    text = (tmp_path / next_matrix.report).read_text()
     assert "`fp-bench results --next --runs door-open/ddim/s0`" in text
     assert "`fp-bench results --runs " not in text and "--runs door-open/flowpolicy/s0`" not in text
 
 
-def test_next_matrix_keeps_its_own_folders_and_settings(capsys):
-    s = NEXT.settings()
-    assert s != Settings() and {k for k in s.to_dict() if s.to_dict()[k] != Settings().to_dict()[k]} == set(NEXT.overrides)
-    lay = NEXT.layout(Layout(Path("runs/results"), Path("docs/results"), Path("docs/RESULTS.md")).docs)
-    assert lay.docs == Path("docs/results") / NEXT.folder and lay.work != Path("runs/results")
+def test_next_matrix_keeps_its_own_folders_and_settings(capsys, next_matrix):
+    s = next_matrix.settings()
+    assert s != Settings() and {k for k in s.to_dict() if s.to_dict()[k] != Settings().to_dict()[k]} == set(next_matrix.overrides)
+    lay = next_matrix.layout(Layout(Path("runs/results"), Path("docs/results"), Path("docs/RESULTS.md")).docs)
+    assert lay.docs == Path("docs/results") / next_matrix.folder and lay.work != Path("runs/results")
     for flag in (["--steps", "3"], ["--work", "w"], ["--rollout-episodes", "0"], ["--ship", "none"]):
         assert results.main(["--next", "--list", *flag]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"drop {flag[0]}" in err[0]
 
 
-def test_committed_next_matrix_records_were_made_with_its_settings():
-    root = Path(__file__).resolve().parents[2]
-    for path in sorted((root / "docs" / "results" / NEXT.folder).glob("*.json")):
-        rec = json.loads(path.read_text())
+def test_next_without_a_declared_next_matrix_is_one_clear_error(monkeypatch, capsys):
+    for module in (results_matrix, results, results_report):
+        monkeypatch.setattr(module, "NEXT", None)
+    assert results.main(["--next", "--list"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no next matrix is declared" in err[0]
+
+
+def test_committed_records_were_made_with_the_declared_settings():
+    results_dir = Path(__file__).resolve().parents[2] / "docs" / "results"
+    recs = [json.loads(p.read_text()) for p in sorted(results_dir.glob("*.json"))]
+    assert {(r.task, r.method, r.seed) for r in DECLARED} >= {(x["task"], x["method"], x["train_seed"])
+                                                              for x in recs if x["method"] != "expert"}
+    for rec in recs:
         if rec["method"] != "expert":
-            assert rec["settings"] == NEXT.settings().to_dict(), path.name
-            assert f"--steps {NEXT.settings().steps} " in rec["commands"]["train"], path.name
+            assert rec["settings"] == Settings().to_dict(), (rec["task"], rec["method"], rec["train_seed"])
+            assert f"--steps {Settings().steps} " in rec["commands"]["train"]
+    for rec in (json.loads(p.read_text()) for p in sorted((results_dir / "steps1000").glob("*__s*.json"))):
+        assert rec["steps"] == 1000 and rec["settings"]["threads"] == 1       # the archived budget
+
+
+def test_each_archive_is_compared_with_the_matrix_above_it(pipeline, tmp_path):
+    first, second = list(ARCHIVES)[:2]
+    docs = tmp_path / "docs"
+    rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
+    for folder, success in (("", 0.9), (first, 0.6), (second, 0.3)):
+        (docs / folder).mkdir(parents=True, exist_ok=True)
+        (docs / folder / "door-open__flowpolicy__s0.json").write_text(json.dumps(dict(rec, success_mean=success)))
+    assert results.main(["--work", str(tmp_path / "w"), "--docs", str(docs), "--report", str(tmp_path / "R.md"),
+                         "--report-only", "--ship", "none"]) == 0
+    text = (tmp_path / "R.md").read_text()
+    one = text.split(f"## Earlier matrix: {ARCHIVES[first].title}")[1].split("## Earlier matrix")[0]
+    two = text.split(f"## Earlier matrix: {ARCHIVES[second].title}")[1].split("## ")[0]
+    assert "| door-open | 90.0 / 60.0 (+30.0) | - |" in one          # the declared matrix above the first
+    assert "| door-open | 60.0 / 30.0 (+30.0) | - |" in two          # the first archive above the second
+    for f in ARCHIVES[first].findings:
+        assert f"- {f}" in one
 
 
 def test_goal_lines_call_equal_success_level_despite_rounding():
