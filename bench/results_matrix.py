@@ -247,22 +247,22 @@ NEXT: NextMatrix | None = None
 # What the declared matrix showed beyond its numbers, written after its runs; printed under "Against the goal".
 FINDINGS: tuple[str, ...] = (
     "Twice the step budget, the one change against the 1000-step matrix (below), raised the mean success over "
-    "the five tasks, over the training seeds both matrices ran, from 80.8% to 91.8% for FlowPolicy and from 82.7% "
-    "to 91.3% for DDIM-10; most on assembly (FlowPolicy 42.2 -> 73.9 over three seeds, DDIM 34.2 -> 72.5 over "
-    "two) and on FlowPolicy's hammer (73.3 -> 86.1; DDIM 81.7 -> 83.9) and drawer-open (93.3 -> 100). Where "
+    "the five tasks, over the training seeds both matrices ran, from 80.8% to 91.8% for FlowPolicy and from 83.3% "
+    "to 92.8% for DDIM-10; most on assembly (FlowPolicy 42.2 -> 73.9, DDIM 37.2 -> 80.0, three seeds each) and "
+    "on FlowPolicy's hammer (73.3 -> 86.1; DDIM 81.7 -> 83.9) and drawer-open (93.3 -> 100). Where "
     "FlowPolicy trailed DDIM at 1000 steps (drawer-open, hammer), it is now level or ahead.",
-    "Over every finished run the two methods are level: FlowPolicy 91.8% and DDIM 91.3% mean over the five "
-    "tasks. FlowPolicy is at or above DDIM on assembly, button-press-wall, drawer-open and hammer, and 2 episodes "
-    "in 180 behind on door-open (98.9 vs 100). Over the training seeds both ran on assembly (0 and 1; DDIM's "
-    "seed 2 is pending) FlowPolicy has 69.2% and DDIM 72.5%. Training seeds move hammer and drawer-open less than "
-    "at 1000 steps (spread over three seeds: hammer FlowPolicy 8.3 points, DDIM 5.0; at 1000 steps 31.7 and "
-    "18.3), but assembly by up to 26.7 (FlowPolicy 81.7 / 56.7 / 83.3, DDIM 81.7 / 63.3), so gaps there are "
-    "within training-seed noise.",
+    "FlowPolicy reaches the 90% goal (91.8% over the five tasks) but DDIM is 1.0 point ahead (92.8%): FlowPolicy "
+    "is at or above DDIM on button-press-wall, drawer-open and hammer (86.1 vs 83.9), 2 episodes in 180 behind "
+    "on door-open (98.9 vs 100) and behind on assembly (73.9 vs 80.0). Training seeds move hammer and drawer-open "
+    "less than at 1000 steps (spread over three seeds: hammer FlowPolicy 8.3 points, DDIM 5.0; at 1000 steps "
+    "31.7 and 18.3), but assembly by up to 31.7 (FlowPolicy 81.7 / 56.7 / 83.3, DDIM 81.7 / 63.3 / 95.0 over "
+    "seeds 0 / 1 / 2), so the assembly gap, and with it the 1-point gap of the means, is within training-seed "
+    "noise.",
     "Assembly stays the weakest task for both (the expert: 100%). FlowPolicy's held-out action MSE there halved "
-    "between steps 1000 and 2000 in all three runs (2.03-2.14x), DDIM's moved 0.95-1.26x, so FlowPolicy is still "
+    "between steps 1000 and 2000 in all three runs (2.03-2.14x), DDIM's moved 0.95-1.72x, so FlowPolicy is still "
     "budget-bound on it; a longer budget does not fit the ~20-minute cap of these 2-core CPUs.",
     "FlowPolicy answers in 5.9-9.1 ms per call against DDIM's 33.2-44.3 ms on the AMX machine (p50, batch 1, 1 "
-    "thread; medians 7.7 and 37.2 ms, 4.8x) at the same success; the Every run table has each run's figure. "
+    "thread; medians 7.7 and 37.3 ms, 4.8x) at the same success; the Every run table has each run's figure. "
     "Trained alone on both cores, 2000 steps took 11.8-15.1 min per run there and 32.6-36.6 min on the Skylake-SP "
     "(3 runs), over the ~20-minute cap.",
 )
