@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from flowpolicy.bench import results
-from flowpolicy.bench import results_matrix, results_report
+from flowpolicy.bench import results, results_matrix, results_report
 from flowpolicy.bench.results_matrix import (ARCHIVES, DECLARED, DELTA_T, Layout, NextMatrix, Run, Settings, parse_run,
                                             train_argv)
 from flowpolicy.sim_worker.observation import ObsConfig
