@@ -4,10 +4,17 @@ Layout: tensors `ema/<param>` (the weights used for inference) and optionally `r
 weights, for fine-tuning); the safetensors metadata holds `format` = "flowpolicy", `format_version` and a
 JSON `header` with the config, task, method, observation spec and pipeline settings, and provenance.
 Nothing in the file is ever unpickled, so a malicious file cannot run code on load.
+
+Nothing is allocated from what the header declares before the declaration is checked: every size is
+bounded (`LIMITS`), the network is first built on the meta device (shapes only, no memory) and its
+parameter shapes and dtypes are compared with the tensors stored in the file, whose byte sizes must fit
+in the file. A header that lies (huge `n_points` or `down_dims` over small weights) is refused in one
+line, and loading costs memory in proportion to the file, not to the header.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +28,23 @@ from .policy import Policy
 
 FORMAT = "flowpolicy"
 FORMAT_VERSION = 1
+
+# Upper bounds on the sizes a header may declare that no stored tensor's shape confirms (the point
+# encoder works on any point count, the U-Net on any horizon, DDIM builds its schedule from a count).
+# Far above any real policy (DP3 uses 512-4096 points, 2 frames, horizons of 4-16), low enough that the
+# buffers and activations a server preallocates for them stay bounded.
+LIMITS = {
+    "spec.n_points": 8192,
+    "spec.n_obs_steps": 16,
+    "spec.n_obs_steps * spec.n_points": 16384,  # points per request, what the encoder's activations scale with
+    "spec.horizon": 256,
+    "spec.n_action_steps": 256,
+    "spec.state_dim": 4096,
+    "spec.action_dim": 4096,
+    "ddim.num_train_timesteps": 10_000,
+    "consistency.num_inference_steps": 1000,
+    "consistency.num_segments": 1000,
+}
 
 
 class CheckpointError(Exception):
@@ -98,18 +122,59 @@ def _sniff(path: Path) -> None:
         )
 
 
-def read_header(path: str | os.PathLike) -> tuple[dict, dict[str, torch.Tensor]]:
-    """-> (header dict, tensors) after checking format and version."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    _sniff(path)
+def _stored(path: Path) -> tuple[dict, dict[str, tuple[tuple[int, ...], str]]]:
+    """-> (metadata, {name: (shape, dtype)}) from the file's own header; reads no tensor data."""
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            stored = {}
+            for k in f.keys():
+                sl = f.get_slice(k)
+                stored[k] = (tuple(int(d) for d in sl.get_shape()), str(sl.get_dtype()))
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({str(e).splitlines()[0][:120]})") from None
+    return meta, stored
+
+
+def _check_byte_sizes(path: Path, stored: dict[str, tuple[tuple[int, ...], str]]) -> None:
+    """The stored tensors must fit in the file (safetensors checks this too; this is cheap insurance)."""
+    total = 0
+    for shape, dtype in stored.values():
+        size = _DTYPE_BYTES.get(dtype)
+        if size is None:
+            raise CheckpointError(f"{path}: tensor dtype {dtype[:20]} is not one a FlowPolicy checkpoint holds")
+        total += math.prod(shape) * size
+    if total > path.stat().st_size:
+        raise CheckpointError(f"{path}: its tensors declare {total} bytes, more than the file's "
+                              f"{path.stat().st_size}: corrupt")
+
+
+_DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1,
+                "BOOL": 1}
+
+
+def read_header(path: str | os.PathLike) -> tuple[dict, dict[str, torch.Tensor]]:
+    """-> (header dict, tensors) after checking format and version (memory: about the file's size)."""
+    path = Path(path)
+    header, _ = _read_meta(path)
+    return header, _load_tensors(path)
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({str(e).splitlines()[0][:120]})") from None
+
+
+def _read_meta(path: Path) -> tuple[dict, dict[str, tuple[tuple[int, ...], str]]]:
+    """-> (header dict, stored tensor shapes and dtypes) after checking format, version and byte sizes."""
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    _sniff(path)
+    meta, stored = _stored(path)
+    _check_byte_sizes(path, stored)
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path}: a safetensors file but not a FlowPolicy checkpoint (no '{FORMAT}' format tag)")
     version = meta.get("format_version")
@@ -121,17 +186,65 @@ def read_header(path: str | os.PathLike) -> tuple[dict, dict[str, torch.Tensor]]
         header = json.loads(meta["header"])
     except (KeyError, json.JSONDecodeError):
         raise CheckpointError(f"{path}: checkpoint header is missing or not valid JSON") from None
-    return header, tensors
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path}: checkpoint header is not a JSON object")
+    return header, stored
+
+
+def check_limits(config: PolicyConfig) -> None:
+    """ValueError naming the first size of `config` beyond LIMITS."""
+    for name, limit in LIMITS.items():
+        value = math.prod(_field(config, part) for part in name.split(" * "))
+        if value > limit:
+            raise ValueError(f"{name} = {value} is beyond this release's limit of {limit}")
+
+
+def _field(config: PolicyConfig, dotted: str) -> int:
+    section, attr = dotted.split(".")
+    return int(getattr(getattr(config, section), attr))
+
+
+def expected_shapes(config: PolicyConfig) -> dict[str, tuple[tuple[int, ...], str]]:
+    """{parameter / buffer name: (shape, safetensors dtype)} of Policy(config), built on the meta device
+    (no memory for the weights). Call check_limits first: DDIM's schedule is built eagerly."""
+    with torch.device("meta"):
+        model = Policy(config)
+    names = {torch.float32: "F32", torch.float64: "F64", torch.float16: "F16", torch.bfloat16: "BF16",
+             torch.int64: "I64", torch.int32: "I32", torch.bool: "BOOL"}
+    return {k: (tuple(v.shape), names.get(v.dtype, str(v.dtype))) for k, v in model.state_dict().items()}
+
+
+def _check_weights(path: Path, config: PolicyConfig, stored: dict[str, tuple[tuple[int, ...], str]]) -> None:
+    """Every ema/ (and raw/, when present) tensor must be exactly what the config declares."""
+    want = expected_shapes(config)
+    for prefix in ("ema/", "raw/"):
+        have = {k[len(prefix):]: v for k, v in stored.items() if k.startswith(prefix)}
+        if prefix == "raw/" and not have:
+            continue
+        missing = sorted(set(want) - set(have))
+        extra = sorted(set(have) - set(want))
+        if missing or extra:
+            what = f"missing {prefix}{missing[0]}" if missing else f"unexpected {prefix}{extra[0][:80]}"
+            raise CheckpointError(f"{path}: weights do not match the config ({what})")
+        for k, (shape, dtype) in want.items():
+            if have[k] != (shape, dtype):
+                got_shape, got_dtype = have[k]
+                raise CheckpointError(
+                    f"{path}: weights do not match the config ({prefix}{k}: the header's config needs "
+                    f"{dtype} {list(shape)}, the file holds {got_dtype} {list(got_shape)[:8]})")
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu", name: str | None = None) -> Checkpoint:
     """A ready-to-run policy (EMA weights, eval mode) plus everything recorded with it."""
     path = Path(path)
-    header, tensors = read_header(path)
+    header, stored = _read_meta(path)
     try:
         config = PolicyConfig.from_json(json.dumps(header["config"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: invalid config in checkpoint ({e})") from None
+        check_limits(config)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(f"{path}: invalid config in checkpoint ({str(e)[:200]})") from None
+    _check_weights(path, config, stored)  # before anything is allocated from the config
+    tensors = _load_tensors(path)
     policy = Policy(config)
     ema = {k[4:]: v for k, v in tensors.items() if k.startswith("ema/")}
     raw = {k[4:]: v for k, v in tensors.items() if k.startswith("raw/")} or None

@@ -92,3 +92,63 @@ def test_wrong_version_bad_header_and_mismatched_weights_are_refused(tmp_path):
     _rewrite(good, tmp_path / "cfg.pt", {"header": json.dumps(header)})
     with pytest.raises(CheckpointError, match="invalid config"):
         load_checkpoint(tmp_path / "cfg.pt")
+
+
+def _header(path):
+    from safetensors import safe_open
+    with safe_open(str(path), "pt") as f:
+        return json.loads(f.metadata()["header"])
+
+
+LIES = {  # what a 585 KiB-class file's header may claim; each would cost gigabytes if believed
+    "n_points": (("spec", "n_points"), 10_000_000, "spec.n_points"),
+    "down_dims": (("network", "down_dims"), [8192, 16384], "weights do not match"),
+    "point_dims": (("network", "point_dims"), [4096, 65536], "weights do not match"),
+    "ddim_steps": (("ddim", "num_train_timesteps"), 1_000_000_000, "ddim.num_train_timesteps"),
+}
+
+
+@pytest.mark.parametrize("lie", sorted(LIES))
+def test_a_lying_header_is_refused_in_one_line(tmp_path, lie):
+    (section, key), value, reason = LIES[lie]
+    good = save_checkpoint(tmp_path / "good.pt", make_tiny_policy(), task="t")
+    header = _header(good)
+    header["config"][section][key] = value
+    _rewrite(good, tmp_path / "lying.pt", {"header": json.dumps(header)})
+    with pytest.raises(CheckpointError, match=reason) as e:
+        load_checkpoint(tmp_path / "lying.pt")
+    assert "\n" not in str(e.value) and len(str(e.value)) < 400
+
+
+def test_lying_headers_cost_fp_serve_no_more_than_a_normal_start(tmp_path):
+    """fp-serve refuses each lying file with exit 2 and one line; peak RSS stays far below 1 GB."""
+    import subprocess
+    import sys
+    good = save_checkpoint(tmp_path / "good.pt", make_tiny_policy(), task="t")
+    probe = ("import resource, sys; from flowpolicy.server.cli import main; rc = main(sys.argv[1:]); "
+             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    for lie in ("n_points", "down_dims"):
+        (section, key), value, reason = LIES[lie]
+        header = _header(good)
+        header["config"][section][key] = value
+        path = tmp_path / f"{lie}.pt"
+        _rewrite(good, path, {"header": json.dumps(header)})
+        r = subprocess.run([sys.executable, "-c", probe, "--ckpt", str(path), "--port", "0", "--metrics-port", "-1",
+                            "--device", "cpu"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, r.stderr
+        errors = [line for line in r.stderr.splitlines() if line.startswith("fp-serve: error:")]
+        assert len(errors) == 1 and reason in errors[0] and "Traceback" not in r.stderr
+        peak_kib = int(r.stdout.split()[-1])  # Linux: ru_maxrss in KiB
+        assert peak_kib < 1024 * 1024, f"{lie}: peak RSS {peak_kib / 1024:.0f} MiB"
+
+
+def test_stored_tensor_of_the_wrong_shape_is_refused_before_loading(tmp_path):
+    good = save_checkpoint(tmp_path / "good.pt", make_tiny_policy(), task="t")
+    from safetensors import safe_open
+    with safe_open(str(good), "pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    tensors["ema/state_normalizer.scale"] = torch.ones(10)
+    save_file(tensors, str(tmp_path / "shape.pt"), metadata=meta)
+    with pytest.raises(CheckpointError, match=r"ema/state_normalizer.scale: the header's config needs F32 \[9\]"):
+        load_checkpoint(tmp_path / "shape.pt")
