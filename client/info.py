@@ -24,6 +24,7 @@ class ModelInfo:
     task: str
     obs_meta: dict = field(default_factory=dict)
     max_batch_size: int = 0
+    max_request_bytes: int = 0  # largest ActRequest the server accepts (0: the server does not say)
 
     @classmethod
     def from_proto(cls, m: pb.ModelInfo) -> "ModelInfo":
@@ -34,4 +35,5 @@ class ModelInfo:
         return cls(name=m.name, n_points=m.n_points, state_dim=m.state_dim, action_dim=m.action_dim,
                    n_obs_steps=m.n_obs_steps, n_action_steps=m.n_action_steps, executed_steps=m.executed_steps,
                    horizon=m.horizon, method=m.method, version=m.version, device=m.device, task=m.task,
-                   obs_meta=meta if isinstance(meta, dict) else {}, max_batch_size=m.max_batch_size)
+                   obs_meta=meta if isinstance(meta, dict) else {}, max_batch_size=m.max_batch_size,
+                   max_request_bytes=m.max_request_bytes)

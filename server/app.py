@@ -15,7 +15,9 @@ queries (flowpolicy.server.zenoh_transport); the drain covers both transports.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import logging
+import ssl
 import threading
 import time
 from collections.abc import Mapping
@@ -30,9 +32,8 @@ from flowpolicy.server.auth import BearerTokenInterceptor
 from flowpolicy.server.engine import BatchingOptions, Engine
 from flowpolicy.server.metrics import ServerMetrics
 from flowpolicy.server.models import ServedModel
-from flowpolicy.server.servicer import PolicyServicer
+from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES, PolicyServicer, add_to_server, transport_limit
 from flowpolicy.v1 import policy_pb2 as pb
-from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,7 @@ class ServeOptions:
     host: str = "127.0.0.1"
     port: int = 50051            # 0 = any free port (PolicyServer.port tells which)
     metrics_port: int = 9090     # 0 = any free port; -1 = no /metrics endpoint
+    metrics_host: str | None = None  # where /metrics listens; None = as host
     batching: BatchingOptions = BatchingOptions()
     grace: float = 10.0          # seconds to answer in-flight requests on shutdown
     tls_cert: str | None = None
@@ -60,6 +62,8 @@ class ServeOptions:
     zenoh_listen: tuple[str, ...] = ()   # zenoh endpoints to listen on, e.g. ("tcp/0.0.0.0:7447",)
     zenoh_connect: tuple[str, ...] = ()  # zenoh routers / peers to connect to
     zenoh_config: str | None = None      # a zenoh JSON5 config file (auth, TLS, scouting, ...)
+    # Largest ActRequest served; larger ones get INVALID_ARGUMENT in their stream (servicer docstring).
+    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
 
     @property
     def zenoh(self) -> bool:
@@ -76,7 +80,33 @@ def _read_pem(path: str, what: str) -> bytes:
     return data
 
 
+def _encrypted_key(*_args) -> bytes:
+    raise ServeError("--tls-key: the key is encrypted; fp-serve needs an unencrypted PEM key")
+
+
+def _check_tls_files(opts: ServeOptions) -> None:
+    """Parse the certificate, the key and the CA with OpenSSL and check that the key belongs to the
+    certificate; gRPC itself would only fail at bind time, after the models have loaded, and name
+    neither file."""
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    try:
+        ctx.load_cert_chain(opts.tls_cert, opts.tls_key, password=_encrypted_key)
+    except ssl.SSLError as e:
+        if e.reason == "KEY_VALUES_MISMATCH":
+            raise ServeError(f"--tls-key {opts.tls_key} does not match the certificate in --tls-cert "
+                             f"{opts.tls_cert}") from None
+        raise ServeError(f"--tls-cert {opts.tls_cert} / --tls-key {opts.tls_key}: not a valid PEM "
+                         f"certificate and private key ({e.reason or e.strerror})") from None
+    if opts.tls_client_ca:
+        try:
+            ctx.load_verify_locations(cafile=opts.tls_client_ca)
+        except ssl.SSLError as e:
+            raise ServeError(f"--tls-client-ca {opts.tls_client_ca}: not a valid PEM CA bundle "
+                             f"({e.reason or e.strerror})") from None
+
+
 def server_credentials(opts: ServeOptions) -> grpc.ServerCredentials | None:
+    """The TLS credentials of `opts` (None without TLS); ServeError (one line) for bad files."""
     if not (opts.tls_cert or opts.tls_key or opts.tls_client_ca):
         return None
     if not (opts.tls_cert and opts.tls_key):
@@ -84,7 +114,18 @@ def server_credentials(opts: ServeOptions) -> grpc.ServerCredentials | None:
     cert = _read_pem(opts.tls_cert, "--tls-cert")
     key = _read_pem(opts.tls_key, "--tls-key")
     ca = _read_pem(opts.tls_client_ca, "--tls-client-ca") if opts.tls_client_ca else None
+    _check_tls_files(opts)
     return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 'localhost' and loopback addresses: a listener other machines cannot reach."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve to any interface
 
 
 class PolicyServer:
@@ -104,7 +145,7 @@ class PolicyServer:
         opts = self.options
         creds = server_credentials(opts)  # before binding anything: bad files fail fast
         self.engine = Engine(self.models, opts.batching, self.metrics)
-        self.servicer = PolicyServicer(self.engine, self.metrics)
+        self.servicer = PolicyServicer(self.engine, self.metrics, opts.max_request_bytes)
         interceptors = [BearerTokenInterceptor(list(opts.auth_tokens))] if opts.auth_tokens else []
         server_options = [
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
@@ -112,12 +153,13 @@ class PolicyServer:
             ("grpc.keepalive_timeout_ms", 10_000),
             ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
             ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.max_receive_message_length", transport_limit(opts.max_request_bytes)),
         ]
         if opts.max_connection_age_s > 0:
             # No max_connection_age_grace_ms: its default is unlimited, so running episodes are never cut.
             server_options.append(("grpc.max_connection_age_ms", max(1, int(opts.max_connection_age_s * 1e3))))
         self._server = grpc.aio.server(interceptors=interceptors, options=server_options)
-        pb_grpc.add_PolicyServiceServicer_to_server(self.servicer, self._server)
+        add_to_server(self.servicer, self._server, opts.max_request_bytes)
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, self._server)
         reflection.enable_server_reflection(
@@ -135,17 +177,18 @@ class PolicyServer:
         await self._server.start()
         try:
             if opts.metrics_port >= 0:
+                metrics_host = opts.metrics_host or opts.host
                 try:
-                    self.metrics_port = self.metrics.serve_http(opts.host, opts.metrics_port)
+                    self.metrics_port = self.metrics.serve_http(metrics_host, opts.metrics_port)
                 except OSError as e:
-                    raise ServeError(f"cannot serve /metrics on {opts.host}:{opts.metrics_port} "
+                    raise ServeError(f"cannot serve /metrics on {metrics_host}:{opts.metrics_port} "
                                      f"({e.strerror})") from None
             if opts.zenoh:
                 from flowpolicy.server import zenoh_transport
                 try:
                     self.zenoh = await zenoh_transport.start(
                         self.engine, self.metrics, opts.zenoh_listen, connect=opts.zenoh_connect,
-                        config_file=opts.zenoh_config)
+                        config_file=opts.zenoh_config, max_request_bytes=opts.max_request_bytes)
                 except zenoh_transport.ZenohStartError as e:
                     raise ServeError(str(e)) from None
         except BaseException:

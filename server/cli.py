@@ -19,13 +19,15 @@ import signal
 import sys
 from pathlib import Path
 
-from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions
+from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions, is_loopback
 from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.engine import BatchingOptions
 from flowpolicy.server.models import BACKENDS
+from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES
 
 log = logging.getLogger("fp-serve")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+MAX_REQUEST_BYTES_LIMIT = 1 << 30  # the transport limit above it must stay within gRPC's int32
 
 
 class UsageError(Exception):
@@ -53,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0 for all interfaces)")
     p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
     p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
+    p.add_argument("--metrics-host", help="address /metrics listens on (default: as --host)")
+    p.add_argument("--max-request-bytes", type=_positive_int, default=DEFAULT_MAX_REQUEST_BYTES,
+                   help="largest serialized ActRequest accepted; a larger one is answered INVALID_ARGUMENT on "
+                        "its stream, which goes on serving (default 64 MiB, the Python client's limit)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--backend", default="auto", choices=BACKENDS,
                    help="auto (default): onnx on the CPU, folded on a GPU; onnx: the folded policy in ONNX Runtime "
@@ -155,7 +161,8 @@ async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> N
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, on_signal, sig)
-    metrics = f", metrics on {opts.host}:{server.metrics_port}/metrics" if server.metrics_port else ""
+    metrics_host = opts.metrics_host or opts.host
+    metrics = f", metrics on {metrics_host}:{server.metrics_port}/metrics" if server.metrics_port else ""
     zenoh = f", zenoh on {' '.join(opts.zenoh_listen or opts.zenoh_connect)}" if opts.zenoh else ""
     print(f"fp-serve: serving {', '.join(models)} on {opts.host}:{server.port}{metrics}{zenoh}", flush=True)
     if args.ready_file:
@@ -189,9 +196,13 @@ def main(argv: list[str] | None = None) -> int:
                 # Bearer tokens guard gRPC only: zenoh would be an open side door.
                 raise UsageError("--auth-token-file does not guard the zenoh transport; secure zenoh with "
                                  "its own authentication or access control in --zenoh-config")
+        if args.max_request_bytes > MAX_REQUEST_BYTES_LIMIT:
+            raise UsageError(f"--max-request-bytes {args.max_request_bytes}: at most {MAX_REQUEST_BYTES_LIMIT} "
+                             "(1 GiB)")
         tokens = tuple(read_tokens(args.auth_token_file)) if args.auth_token_file else ()
         opts = ServeOptions(
-            host=args.host, port=args.port, metrics_port=args.metrics_port,
+            host=args.host, port=args.port, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
+            max_request_bytes=args.max_request_bytes,
             batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue),
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
             auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
@@ -204,7 +215,10 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as e:
                 raise UsageError(str(e)) from None
         from flowpolicy.server.app import server_credentials
-        server_credentials(opts)  # check TLS files before the (slow) model loading
+        server_credentials(opts)  # parse the TLS files, key against certificate, before the (slow) model loading
+        if not args.tls_cert and not is_loopback(args.host):
+            print(f"fp-serve: warning: --host {args.host} without --tls-cert/--tls-key: requests, answers and "
+                  "bearer tokens cross the network unencrypted", file=sys.stderr, flush=True)
         if args.threads:
             # One process per machine is the usual deployment; on a shared host, oversubscribed OpenMP
             # threads spin against each other and latency collapses, so the count is a deliberate flag.

@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from flowpolicy.server.errors import InvalidArgument, NotFound
+from flowpolicy.server.errors import InvalidArgument, NotFound, clip
 from flowpolicy.v1 import policy_pb2 as pb
 
 FLOAT32_LE = np.dtype("<f4")
@@ -74,7 +74,7 @@ def resolve_model(name: str, specs: Mapping[str, ObsSpec]) -> str:
     """The served model a request addresses: its name, or the only model when name is empty."""
     if name:
         if name not in specs:
-            raise NotFound(f"model: no model named {name!r}; served: {', '.join(sorted(specs))}")
+            raise NotFound(f"model: no model named {clip(name)!r}; served: {', '.join(sorted(specs))}")
         return name
     if len(specs) == 1:
         return next(iter(specs))

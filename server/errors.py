@@ -9,6 +9,13 @@ from __future__ import annotations
 
 import grpc
 
+MAX_ECHO_CHARS = 128  # a client-supplied string quoted in an error is cut to this many characters
+
+
+def clip(text: str, limit: int = MAX_ECHO_CHARS) -> str:
+    """`text` as an error message may quote it: at most `limit` characters, '...' marking a cut."""
+    return text if len(text) <= limit else text[:limit] + "..."
+
 
 class ServingError(Exception):
     """A request-level failure with a gRPC status code and a one-line message."""

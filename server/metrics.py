@@ -47,6 +47,9 @@ class ServerMetrics:
             "flowpolicy_queue_depth", "Requests waiting in the batcher queue", ["model"], registry=r)
         self.queue_capacity = Gauge(
             "flowpolicy_queue_capacity", "Batcher queue bound (--max-queue)", ["model"], registry=r)
+        self.too_large = Counter(
+            "flowpolicy_requests_too_large_total", "Act requests refused for exceeding --max-request-bytes",
+            ["transport"], registry=r)
         self.model_info = Gauge(
             "flowpolicy_model_info", "Served model (value 1)", ["model", "version", "method", "device", "task"],
             registry=r)
@@ -88,6 +91,7 @@ class ServerMetrics:
         """Declare a transport ("grpc", "zenoh"): its active-streams gauge reads 0 before the first
         stream (a zenoh session counts as a stream) and its request series exist for every model."""
         self.active_streams.labels(transport).set(0)
+        self.too_large.labels(transport)
         if transport not in self._transports:
             self._transports.append(transport)
             for model in self._models:
@@ -99,6 +103,9 @@ class ServerMetrics:
         self.requests.labels(m, code, transport).inc()
         if duration_s is not None:
             self.request_duration.labels(m, transport).observe(duration_s)
+
+    def request_too_large(self, transport: str) -> None:
+        self.too_large.labels(transport).inc()
 
     def stream_opened(self, transport: str) -> None:
         self.active_streams.labels(transport).inc()

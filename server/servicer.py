@@ -5,6 +5,11 @@ client may have several requests in flight on one stream, up to PIPELINE_DEPTH),
 handler answers them strictly in request order. Every request gets a response carrying its
 request id and a status; a failed request never ends the stream. Unexpected exceptions are
 logged here with their traceback and reach the client as INTERNAL with one short line.
+
+Message size: the transport accepts messages up to `transport_limit(max_request_bytes)`, above the
+served limit, so that a request over `max_request_bytes` still arrives as a message and is answered
+INVALID_ARGUMENT on its stream (which goes on serving) instead of gRPC ending the whole stream. The
+Act deserializer sees the wire size and hands the reader an `Oversized` in place of the request.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 log = logging.getLogger(__name__)
 
 TRANSPORT = "grpc"
+DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024  # the Python client's send limit
+GRPC_MAX_MESSAGE = 2**31 - 1                   # gRPC's message lengths are int32
 PIPELINE_DEPTH = 64  # requests one stream may have in flight before the server stops reading it
 _END = object()      # the client half-closed (or the read failed)
 _DRAIN = object()    # the server is shutting down
@@ -40,29 +47,78 @@ class _Abort:
         self.code, self.details = code, details
 
 
-def model_info_pb(d: ModelDescription) -> pb.ModelInfo:
+class Oversized:
+    """An Act message over the served size limit: its request id (to answer it) and its size."""
+
+    __slots__ = ("request_id", "nbytes")
+
+    def __init__(self, request_id: str, nbytes: int):
+        self.request_id, self.nbytes = request_id, nbytes
+
+
+def transport_limit(max_request_bytes: int) -> int:
+    """gRPC's receive limit for a served limit: twice it, at least 16 MiB more (so a request well over
+    the limit is still answered in its stream), within gRPC's int32 maximum."""
+    return min(GRPC_MAX_MESSAGE, max(2 * max_request_bytes, max_request_bytes + 16 * 1024 * 1024))
+
+
+def act_request_deserializer(max_request_bytes: int):
+    """bytes -> ActRequest, or Oversized when the bytes exceed `max_request_bytes`."""
+    parse = pb.ActRequest.FromString
+
+    def deserialize(data: bytes):
+        msg = parse(data)
+        if len(data) > max_request_bytes:
+            return Oversized(msg.request_id[:128], len(data))
+        return msg
+    return deserialize
+
+
+def add_to_server(servicer: "PolicyServicer", server, max_request_bytes: int) -> None:
+    """pb_grpc.add_PolicyServiceServicer_to_server with the size-checking Act deserializer."""
+    handlers = {
+        "Act": grpc.stream_stream_rpc_method_handler(
+            servicer.Act, request_deserializer=act_request_deserializer(max_request_bytes),
+            response_serializer=pb.ActResponse.SerializeToString),
+        "ListModels": grpc.unary_unary_rpc_method_handler(
+            servicer.ListModels, request_deserializer=pb.ListModelsRequest.FromString,
+            response_serializer=pb.ListModelsResponse.SerializeToString),
+        "GetModelInfo": grpc.unary_unary_rpc_method_handler(
+            servicer.GetModelInfo, request_deserializer=pb.GetModelInfoRequest.FromString,
+            response_serializer=pb.ModelInfo.SerializeToString),
+    }
+    name = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, handlers),))
+    server.add_registered_method_handlers(name, handlers)
+
+
+def model_info_pb(d: ModelDescription, max_request_bytes: int = 0) -> pb.ModelInfo:
     return pb.ModelInfo(
         name=d.name, n_points=d.n_points, state_dim=d.state_dim, action_dim=d.action_dim,
         n_obs_steps=d.n_obs_steps, n_action_steps=d.n_action_steps, executed_steps=d.executed_steps,
         horizon=d.horizon, method=d.method, version=d.version, device=d.device, task=d.task,
-        obs_meta_json=json.dumps(d.obs_meta, sort_keys=True), max_batch_size=d.max_batch_size)
+        obs_meta_json=json.dumps(d.obs_meta, sort_keys=True), max_batch_size=d.max_batch_size,
+        max_request_bytes=max_request_bytes)
 
 
 class PolicyServicer(pb_grpc.PolicyServiceServicer):
-    def __init__(self, engine: Engine, metrics: ServerMetrics | None = None):
+    def __init__(self, engine: Engine, metrics: ServerMetrics | None = None,
+                 max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES):
         self.engine = engine
         self.metrics = metrics
+        self.max_request_bytes = max_request_bytes
         self._streams: set[asyncio.Queue] = set()
         if metrics:
             metrics.transport(TRANSPORT)
 
     # ---- unary -------------------------------------------------------------------------------
     async def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ListModelsResponse:
-        return pb.ListModelsResponse(models=[model_info_pb(d) for d in self.engine.descriptions()])
+        return pb.ListModelsResponse(models=[model_info_pb(d, self.max_request_bytes)
+                                             for d in self.engine.descriptions()])
 
     async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:
         try:
-            return model_info_pb(self.engine.describe(request.model))
+            return model_info_pb(self.engine.describe(request.model), self.max_request_bytes)
         except ServingError as e:
             await context.abort(e.code, e.message)
 
@@ -138,6 +194,12 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
     async def _answer(self, sid: int, msg: pb.ActRequest, received: float, deadline: float | None) -> pb.ActResponse:
         """One request -> its response; never raises for a request's fault."""
+        if type(msg) is Oversized:
+            if self.metrics:
+                self.metrics.request_too_large(TRANSPORT)
+            return self._error(msg.request_id, None, grpc.StatusCode.INVALID_ARGUMENT,
+                               f"request: expected at most {self.max_request_bytes} bytes (the server's "
+                               f"--max-request-bytes), got {msg.nbytes} bytes")
         rid = msg.request_id[:128]
         label = self._model_label(msg.model)
         try:

@@ -39,9 +39,9 @@ from flowpolicy.client.zenoh_keys import (
     CLOSE_PARAM, SESSION_PARAM, act_key, encoding, info_key, zenoh_config, zenoh_error_line)
 from flowpolicy.server.codec import decode_act_request
 from flowpolicy.server.engine import Engine
-from flowpolicy.server.errors import InvalidArgument, ServingError
+from flowpolicy.server.errors import InvalidArgument, ServingError, clip
 from flowpolicy.server.metrics import ServerMetrics
-from flowpolicy.server.servicer import model_info_pb, ok_response
+from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES, model_info_pb, ok_response
 from flowpolicy.v1 import policy_pb2 as pb
 
 log = logging.getLogger(__name__)
@@ -59,7 +59,8 @@ class ZenohStartError(RuntimeError):
 
 async def start(engine: Engine, metrics: ServerMetrics | None, endpoint: str | Sequence[str] | None, *,
                 connect: Sequence[str] = (), multicast: bool = False, config_file: str | None = None,
-                session_idle_s: float = SESSION_IDLE_S, max_sessions: int = MAX_SESSIONS) -> "ZenohTransport":
+                session_idle_s: float = SESSION_IDLE_S, max_sessions: int = MAX_SESSIONS,
+                max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES) -> "ZenohTransport":
     """Open a zenoh session listening on `endpoint` (one or several; None: only `connect`) and
     declare every model's queryables. Call on the event loop that runs `engine`."""
     listen = [endpoint] if isinstance(endpoint, str) else list(endpoint or ())
@@ -67,7 +68,8 @@ async def start(engine: Engine, metrics: ServerMetrics | None, endpoint: str | S
         cfg = zenoh_config(listen=listen, connect=connect, multicast=multicast, config_file=config_file)
     except ValueError as e:
         raise ZenohStartError(str(e)) from None
-    t = ZenohTransport(engine, metrics, session_idle_s=session_idle_s, max_sessions=max_sessions)
+    t = ZenohTransport(engine, metrics, session_idle_s=session_idle_s, max_sessions=max_sessions,
+                       max_request_bytes=max_request_bytes)
     await t.open(cfg, " ".join(listen + list(connect)) or "the configured endpoints")
     return t
 
@@ -118,8 +120,9 @@ class _Sessions:
 
 class ZenohTransport:
     def __init__(self, engine: Engine, metrics: ServerMetrics | None, *, session_idle_s: float = SESSION_IDLE_S,
-                 max_sessions: int = MAX_SESSIONS):
+                 max_sessions: int = MAX_SESSIONS, max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES):
         self.engine, self.metrics = engine, metrics
+        self.max_request_bytes = max_request_bytes
         self.sessions = _Sessions(engine, metrics, session_idle_s, max_sessions)
         # Queries handed to the loop and not yet answered; beyond the limit they are refused at once.
         self.max_pending = 2 * sum(b.max_queue for b in engine.batchers.values()) + 64
@@ -143,7 +146,7 @@ class ZenohTransport:
         for name in self.engine.models:
             self._queryables.append(self._z.declare_queryable(
                 act_key(name), lambda q, m=name: self._on_query(q, m), complete=True))
-            info = model_info_pb(self.engine.models[name].description).SerializeToString()
+            info = model_info_pb(self.engine.models[name].description, self.max_request_bytes).SerializeToString()
             self._queryables.append(self._z.declare_queryable(
                 info_key(name), lambda q, k=info_key(name), b=info: self._reply_now(q, k, b, "ModelInfo"),
                 complete=True))
@@ -209,7 +212,8 @@ class ZenohTransport:
             self.sessions.close(session_id)
             return pb.ActResponse(status=pb.Status(code=0), model=model).SerializeToString(), False, "ActResponse"
         try:
-            msg = pb.ActRequest.FromString(query.payload.to_bytes() if query.payload is not None else b"")
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            msg = pb.ActRequest.FromString(payload)
         except DecodeError:
             self._count(model, grpc.StatusCode.INVALID_ARGUMENT)
             status = pb.Status(code=grpc.StatusCode.INVALID_ARGUMENT.value[0],
@@ -218,12 +222,17 @@ class ZenohTransport:
         rid = msg.request_id[:128]
         label = model if msg.model in ("", model) else None  # never an arbitrary client string
         try:
+            if len(payload) > self.max_request_bytes:
+                if self.metrics:
+                    self.metrics.request_too_large(TRANSPORT)
+                raise InvalidArgument("request", f"at most {self.max_request_bytes} bytes (the server's "
+                                      "--max-request-bytes)", f"{len(payload)} bytes")
             if session_id is None or not _SESSION_ID.match(session_id):
                 raise InvalidArgument(f"selector parameter {SESSION_PARAM}",
                                       "a session id of 1-128 characters [A-Za-z0-9._-]",
                                       "none" if session_id is None else repr(session_id[:40]))
             if msg.model and msg.model != model and msg.model in self.engine.obs_specs:
-                raise InvalidArgument("model", f"{model!r} (the key expression's model) or empty", repr(msg.model))
+                raise InvalidArgument("model", f"{model!r} (the key expression's model) or empty", repr(clip(msg.model)))
             if not msg.model:
                 msg.model = model
             inp = decode_act_request(msg, self.engine.obs_specs)  # NOT_FOUND for a model nobody serves

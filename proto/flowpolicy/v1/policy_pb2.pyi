@@ -105,7 +105,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size")
+    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size", "max_request_bytes")
     NAME_FIELD_NUMBER: _ClassVar[int]
     N_POINTS_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -120,6 +120,7 @@ class ModelInfo(_message.Message):
     TASK_FIELD_NUMBER: _ClassVar[int]
     OBS_META_JSON_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    MAX_REQUEST_BYTES_FIELD_NUMBER: _ClassVar[int]
     name: str
     n_points: int
     state_dim: int
@@ -134,4 +135,5 @@ class ModelInfo(_message.Message):
     task: str
     obs_meta_json: str
     max_batch_size: int
-    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ...) -> None: ...
+    max_request_bytes: int
+    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ..., max_request_bytes: _Optional[int] = ...) -> None: ...
