@@ -198,6 +198,48 @@ PRESETS: dict[str, NetworkConfig] = {
 }
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """The training settings that go with a preset: fp-train's defaults for it.
+
+    Exactly one of `steps` and `epochs` is set. `delta_t` is FlowPolicy's consistency time gap (DDIM has no
+    consistency pairs and ignores it).
+    """
+
+    batch_size: int
+    lr: float
+    warmup: int
+    delta_t: float
+    steps: int | None = None
+    epochs: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.steps is None) == (self.epochs is None):
+            raise ValueError("a recipe sets exactly one of steps and epochs")
+        for name in ("batch_size", "steps", "epochs"):
+            value = getattr(self, name)
+            if value is not None:
+                _positive(name, value)
+        if not self.lr > 0 or self.warmup < 0:
+            raise ValueError(f"lr must be > 0 and warmup >= 0, got {self.lr}, {self.warmup}")
+        ConsistencyConfig(delta_t=self.delta_t)
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+# The CPU presets train with the recipe of the results table (docs/RESULTS.md, docs/training.md: how each
+# setting was chosen); `paper` keeps the reference code's, made for a GPU (3000 epochs, ~45k steps).
+_CPU_RECIPE = Recipe(batch_size=64, lr=1e-3, warmup=200, delta_t=0.25, steps=2000)
+RECIPES: dict[str, Recipe] = {
+    "paper": Recipe(batch_size=128, lr=1e-4, warmup=500, delta_t=ConsistencyConfig.delta_t, epochs=3000),
+    "cpu-base": _CPU_RECIPE,
+    "cpu-small": _CPU_RECIPE,
+    "tiny": _CPU_RECIPE,
+}
+DEFAULT_PRESET = "cpu-small"
+
+
 def make_config(
     preset: str,
     *,

@@ -7,7 +7,7 @@ import sys
 
 import torch
 
-from .config import PAIR_LIMITS, PREDICTIONS, PRESETS, TARGETS, ConsistencyConfig, make_config
+from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .sampler import window_indices
 from .train import TrainConfig, split_episodes, train
@@ -21,15 +21,28 @@ def resolve_device(name: str) -> str:
     return name
 
 
+def recipes_epilog() -> str:
+    """The effective defaults of every preset, for --help."""
+    lines = ["defaults per preset (flags given on the command line override them):"]
+    for name, r in RECIPES.items():
+        budget = f"--steps {r.steps}" if r.steps else f"--epochs {r.epochs}"
+        lines.append(f"  {name:<10} {budget} --batch-size {r.batch_size} --lr {r.lr:g} --warmup {r.warmup} "
+                     f"--delta-t {r.delta_t:g}")
+    lines.append("The CPU presets' settings are the results table's (docs/training.md); paper's are the reference's.")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fp-train", description=__doc__)
+    p = argparse.ArgumentParser(prog="fp-train", description=__doc__, epilog=recipes_epilog(),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="DP3-layout zarr dataset (fp-collect output or imported)")
     p.add_argument("--out", required=True, help="checkpoint to write, e.g. door-open.pt")
-    p.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS))
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
+                   help="network size and its training defaults (below; default %(default)s)")
     p.add_argument("--method", default="flowpolicy", choices=["flowpolicy", "ddim"])
     p.add_argument("--target", default="live", choices=TARGETS, help="consistency target branch (flowpolicy only)")
-    p.add_argument("--delta-t", type=float, default=ConsistencyConfig.delta_t,
-                   help="time gap of the consistency pairs (flowpolicy only; default %(default)g, the reference's): "
+    p.add_argument("--delta-t", type=float,
+                   help="time gap of the consistency pairs (flowpolicy only; default: the preset's): "
                         "the data term of the loss scales with it")
     p.add_argument("--num-segments", type=int, default=ConsistencyConfig.num_segments,
                    help="time segments of the consistency loss (flowpolicy only; default %(default)d, the paper's): "
@@ -43,11 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the network outputs (flowpolicy only): the velocity (reference) or the clean "
                         "action chunk, from which the velocity is derived")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--steps", type=int, help="optimizer steps (default 3000)")
+    g.add_argument("--steps", type=int, help="optimizer steps (default: the preset's)")
     g.add_argument("--epochs", type=int, help="passes over the training windows")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--batch-size", type=int, help="windows per step (default: the preset's)")
+    p.add_argument("--lr", type=float, help="peak AdamW learning rate (default: the preset's)")
+    p.add_argument("--warmup", type=int, help="linear warm-up steps before the cosine decay (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-points", type=int, help="points per cloud (default: the dataset's)")
     p.add_argument("--val-episodes", type=int, default=1, help="episodes held out for the sample-MSE signal")
@@ -81,16 +94,22 @@ def main(argv: list[str] | None = None) -> int:
         n_points = args.n_points or n_data_points
         if n_points > n_data_points:
             raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
+        recipe = RECIPES[args.preset]
+        batch_size = args.batch_size or recipe.batch_size
+        lr = args.lr if args.lr is not None else recipe.lr
+        warmup = args.warmup if args.warmup is not None else recipe.warmup
+        delta_t = args.delta_t if args.delta_t is not None else recipe.delta_t
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
-                             delta_t=args.delta_t, prediction=args.prediction, num_segments=args.num_segments,
+                             delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
                              pair_limit=args.pair_limit)
-        steps = args.steps or 3000
-        if args.epochs:
+        epochs = args.epochs or (None if args.steps else recipe.epochs)
+        steps = args.steps or recipe.steps
+        if epochs:
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)
             n_windows = len(window_indices(data.episode_ends, config.spec, train_eps))
-            steps = args.epochs * max(1, n_windows // min(args.batch_size, n_windows))
-        tc = TrainConfig(steps=steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=min(args.warmup, steps),
+            steps = epochs * max(1, n_windows // min(batch_size, n_windows))
+        tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(warmup, steps),
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
                          val_episodes=args.val_episodes, device=resolve_device(args.device))
     except (DatasetError, ValueError) as e:

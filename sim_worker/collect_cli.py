@@ -1,6 +1,6 @@
 """fp-collect: scripted-expert demos -> DP3-layout zarr, or validate / import a DP3-format dataset.
 
-    fp-collect --task door-open --episodes 10 --out data/door-open.zarr --seed 0
+    fp-collect --task door-open --out data/door-open.zarr
     fp-collect --check data/adroit-door.zarr [--task adroit-door]
     fp-collect --import-dp3 dp3/adroit_door_expert.zarr --task adroit-door --out data/adroit-door.zarr
 """
@@ -17,7 +17,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fp-collect", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--task", help="Metaworld task (door-open, assembly-v3, ...) or Adroit task (adroit-door, ...)")
-    p.add_argument("--episodes", type=int, default=10, help="demos to keep (default 10)")
+    p.add_argument("--episodes", type=int, default=11,
+                   help="demos to keep (default 11: fp-train trains on 10 and holds one out, as the results table)")
     p.add_argument("--out", help="output dataset folder (.zarr)")
     p.add_argument("--seed", type=int, default=0, help="run seed: episode i gets the demo layout of (seed, i)")
     p.add_argument("--max-steps", type=int, help="steps per episode (default: the task family's, 200 for Metaworld)")

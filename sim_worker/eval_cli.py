@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", required=True, help="FlowPolicy checkpoint (.pt, safetensors)")
     p.add_argument("--task", help="task to run (default: the checkpoint's task)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per seed (default 20)")
-    p.add_argument("--seeds", default="0", help="environment seeds, e.g. 0,1,2 or 0-4 (default 0)")
+    p.add_argument("--seeds", default="0,1,2",
+                   help="environment seeds, e.g. 0,1,2 or 0-4 (default 0,1,2: 60 episodes, the results table's)")
     p.add_argument("--json", help="write the summary here")
     p.add_argument("--record", help="write a video (.mp4 or .gif) of the first episode(s)")
     p.add_argument("--record-episodes", type=int, default=1, help="episodes to put in the video (default 1)")

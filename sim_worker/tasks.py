@@ -49,13 +49,14 @@ class Family:
     n_points: int
 
 
-# Metaworld: DP3's camera (corner2 moved to [0.6, 0.295, 0.8]) at 128x128, 200 steps per episode.
+# Metaworld: DP3's camera (corner2 moved to [0.6, 0.295, 0.8]) at 128x128, 200 steps per episode, 512 points
+# (the results table's; the paper samples 1024 on Metaworld: `--n-points 1024`).
 # The crop keeps the objects, gripper and lower forearm above the table and drops the floor, the
 # background, the upper arm and the pedestal (world frame: the table top is the plane z = 0). Its floor
 # sits 5 mm above the table top, as DP3's does (z > -0.795 with the camera 0.8 m above the table): the
 # table plane's points lie within z (-0.005, 0.002) and would otherwise take over half of the sampled points.
 METAWORLD = Family("metaworld", 200, "corner2", (0.6, 0.295, 0.8), 128,
-                   (-0.6, 0.6, 0.3, 1.0, 0.005, 0.6), 1024)
+                   (-0.6, 0.6, 0.3, 1.0, 0.005, 0.6), 512)
 
 # Adroit: the camera that sees the whole table (and the door frame) at 84x84, 300 steps (DP3's
 # evaluation length); the crop keeps the table top and everything above it up to 0.8 m.

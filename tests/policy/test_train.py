@@ -4,7 +4,7 @@ import torch
 
 from flowpolicy.policy import train_cli
 from flowpolicy.policy.checkpoint import load_checkpoint
-from flowpolicy.policy.config import make_config
+from flowpolicy.policy.config import DEFAULT_PRESET, PRESETS, RECIPES, Recipe, make_config
 from flowpolicy.policy.dataset import read_dataset
 from flowpolicy.policy.train import TrainConfig, _batch_rows, cosine_with_warmup, train
 from tests.helpers import make_toy_dataset
@@ -45,6 +45,36 @@ def test_fp_train_bad_inputs(toy, tmp_path, capsys):
     assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), "--delta-t", "1.5"]) == 2
     assert "delta_t must be in (0, 1)" in capsys.readouterr().err
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_fp_train_defaults_are_the_presets_recipe(toy, tmp_path):
+    # Only the budget is given: batch size, lr, warm-up and delta_t come from the tiny preset's recipe, and the
+    # checkpoint records what was used.
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--no-progress"]) == 0
+    ck = load_checkpoint(out)
+    recipe = RECIPES["tiny"]
+    assert (recipe.batch_size, recipe.lr, recipe.delta_t) == (64, 1e-3, 0.25)
+    assert ck.provenance["train"]["batch_size"] == recipe.batch_size and ck.provenance["train"]["lr"] == recipe.lr
+    assert ck.provenance["train"]["warmup_steps"] == 2     # the recipe's 200, capped at the budget
+    assert ck.config.consistency.delta_t == recipe.delta_t
+
+
+def test_fp_train_help_prints_every_presets_defaults(capsys):
+    with pytest.raises(SystemExit):
+        train_cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert "cpu-small  --steps 2000 --batch-size 64 --lr 0.001 --warmup 200 --delta-t 0.25" in out
+    assert "paper      --epochs 3000 --batch-size 128 --lr 0.0001 --warmup 500 --delta-t 0.01" in out
+
+
+def test_recipes_cover_every_preset_and_validate():
+    assert set(RECIPES) == set(PRESETS) and DEFAULT_PRESET in RECIPES
+    with pytest.raises(ValueError, match="exactly one of steps and epochs"):
+        Recipe(batch_size=8, lr=1e-3, warmup=0, delta_t=0.25, steps=10, epochs=1)
+    with pytest.raises(ValueError, match="delta_t"):
+        Recipe(batch_size=8, lr=1e-3, warmup=0, delta_t=1.5, steps=10)
 
 
 def test_fp_train_delta_t_reaches_the_checkpoint(toy, tmp_path):

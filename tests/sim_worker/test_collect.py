@@ -29,13 +29,13 @@ def test_expert_episode_becomes_a_valid_dataset(tmp_path):
     assert (r.kept, r.tried, r.mean_length, r.interrupted) == (1, 1, 100.0, False)
     data = read_dataset(out, load_optional=True)
     assert data.n_episodes == 1 and data.n_frames == 100
-    assert data.data["point_cloud"].shape == (100, 1024, 3)
+    assert data.data["point_cloud"].shape == (100, 512, 3)
     assert data.data["state"].shape == (100, 9) and data.data["action"].shape == (100, 4)
     assert data.data["depth"].shape == (100, 128, 128) and data.data["full_state"].shape == (100, 39)
     assert np.abs(data.data["action"]).max() <= 1.0          # the executed (clipped) actions
     a = data.attrs
     assert a["task"] == "button-press-wall" and a["observation"]["camera"] == "corner2"
-    assert a["observation"]["n_points"] == 1024 and a["seed"] == 0 and "mujoco" in a["versions"]
+    assert a["observation"]["n_points"] == 512 and a["seed"] == 0 and "mujoco" in a["versions"]
     assert a["layouts"]["stream"] == "demo" and a["layouts"]["kept_indices"] == [0]
     assert a["layouts"]["first_success_steps"][0] < 95
 
@@ -131,3 +131,12 @@ def test_cli_errors(tmp_path, capsys):
     assert "import a DP3-format dataset" in capsys.readouterr().err
     assert _exit_code(collect_main, ["--task", "reach", "--out", str(tmp_path / "r.zarr"), "--crop", "1,2"]) == 1
     assert "--crop needs 6" in capsys.readouterr().err
+
+
+def test_defaults_are_the_results_tables_protocol():
+    # 11 demos (fp-train holds the last one out) of 512 points: what docs/RESULTS.md's runs collected.
+    from flowpolicy.sim_worker.collect_cli import build_parser
+    from flowpolicy.sim_worker.observation import ObsConfig
+
+    assert build_parser().parse_args(["--task", "hammer", "--out", "x"]).episodes == 11
+    assert ObsConfig.for_task("hammer").n_points == 512

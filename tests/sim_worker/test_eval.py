@@ -49,7 +49,9 @@ def test_fp_eval_writes_the_summary(tiny_checkpoint, tmp_path, capsys):
     assert "door-open: success 0.000 over 2 episodes" in capsys.readouterr().out
     assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--max-steps", "9", "--history", "per-call",
                        "--json", str(out), "--no-progress"]) == 0
-    assert json.loads(out.read_text())["history"] == "per-call"
+    s = json.loads(out.read_text())
+    assert s["history"] == "per-call"
+    assert s["seeds"] == [0, 1, 2] and s["n_episodes"] == 3      # the default: the results table's env seeds
     for flag, stream in ((["--layouts", "validation"], "validation"), (["--demo-layouts"], "demo")):
         assert _exit_code(["--ckpt", tiny_checkpoint, "--episodes", "1", "--max-steps", "3", *flag,
                            "--json", str(out), "--no-progress"]) == 0

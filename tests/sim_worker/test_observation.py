@@ -41,9 +41,9 @@ def test_metaworld_table_at_z0_and_the_puck_where_metaworld_puts_it(push):
 def test_observation_shapes_and_crop(push):
     env, pipe = push
     o = pipe.observe(keep_depth=True)
-    assert o.points.shape == (1024, 3) and o.points.dtype == np.float32
+    assert o.points.shape == (512, 3) and o.points.dtype == np.float32
     assert o.agent_pos.shape == (9,) and o.depth.shape == (128, 128)
-    assert o.n_cropped > 1024
+    assert o.n_cropped > 512
     lo, hi = np.array(pipe.config.crop[0::2]), np.array(pipe.config.crop[1::2])
     assert np.all((o.points > lo) & (o.points < hi))       # crop keeps only workspace points
     assert set(o.timings_ms) == {"render", "cloud", "crop", "fps"}

@@ -42,7 +42,7 @@ class Recording:
         self.log.append(("observe", self.env.env.curr_path_length))
 
     def act(self, points, agent_pos):
-        assert points.shape == (1024, 3) and agent_pos.shape == (9,)
+        assert points.shape == (512, 3) and agent_pos.shape == (9,)
         self.log.append(("act", self.env.env.curr_path_length))
         return np.zeros((3, 4), np.float32)
 
