@@ -144,11 +144,14 @@ def pip_installs(commands: list[list[str]]) -> list[PipInstall]:
 
 
 def apt_packages(commands: list[list[str]]) -> set[str]:
-    """Packages named by `apt-get install` / `apt install` commands."""
+    """Packages named by `apt-get install` / `apt install` commands, or by scripts/python_env.sh's
+    `ensure_debs` (which installs those of its packages that are missing)."""
     pkgs = set()
     for words in commands:
         if len(words) >= 2 and words[0] in {"apt-get", "apt"} and "install" in words:
             pkgs |= {w for w in words[words.index("install") + 1:] if not w.startswith("-")}
+        elif words[:1] == ["ensure_debs"]:
+            pkgs |= set(words[1:])
     return pkgs
 
 
