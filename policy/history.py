@@ -27,6 +27,13 @@ class ObservationHistory:
         else:
             self._frames.append(frame)
 
+    def frames(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+        """-> (points frames (N, 3), agent_pos frames (Ds,)), oldest first: the stored arrays, not copies."""
+        if not self._frames:
+            raise RuntimeError("no observation pushed since the last reset")
+        points, agent_pos = zip(*self._frames)
+        return points, agent_pos
+
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """-> points (To, N, 3), agent_pos (To, Ds), oldest first."""
         if not self._frames:

@@ -1,8 +1,11 @@
 """Dynamic batcher: requests from every stream for one model -> stacked forward passes.
 
 One batcher per model, one dedicated worker thread (inference never runs on the event loop).
-`submit(payload, deadline)` returns a `concurrent.futures.Future` of `(output, BatchInfo)`; the
-asyncio side awaits it through `asyncio.wrap_future`.
+`submit(payload, deadline, future)` queues a `Ticket`; when its batch has run, the worker sets the
+ticket's `outcome` and hands the whole batch to `deliver` in one call. The default `deliver` resolves
+each ticket's `concurrent.futures.Future` on the worker thread; the engine passes one that makes a
+single `call_soon_threadsafe` per batch onto its event loop (one loop wake-up per batch, not one per
+request), where asyncio futures are resolved.
 
 When a batch goes (the policy):
 - a request that finds the worker idle (nothing ran for longer than `max_delay_s`) goes at once,
@@ -10,9 +13,13 @@ When a batch goes (the policy):
 - otherwise (under load) the worker waits until as many requests are queued as the previous
   batch had (the clients it just served coming back), or until `max_delay_s` after the later of
   the previous batch's end and the oldest request's arrival, whichever comes first;
-- a batch holds at most `max_batch_size` requests; the queue holds at most `max_queue` waiting
-  requests and `submit` refuses more with ResourceExhausted instead of growing;
-- requests whose deadline passed, or whose future was cancelled (stream gone), are not computed.
+- a batch holds at most `max_batch_size` requests; at most `max_queue` requests wait, and `submit`
+  refuses more with ResourceExhausted instead of growing.
+
+Admission never wastes capacity: `discard(ticket)` (a cancelled or expired request) takes a waiting
+ticket out of the queue's count at once (it is skipped, never computed, when the worker reaches it),
+and a ticket whose deadline has passed when its batch is formed is answered DeadlineExceeded and does
+not take a batch slot.
 """
 
 from __future__ import annotations
@@ -22,13 +29,15 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass
 from typing import Any
 
 from flowpolicy.server.errors import DeadlineExceeded, InternalError, ResourceExhausted, Unavailable
 
 log = logging.getLogger(__name__)
+
+QUEUED, TAKEN, DROPPED = 0, 1, 2  # Ticket.state
 
 
 @dataclass(frozen=True)
@@ -40,18 +49,40 @@ class BatchInfo:
     batch_size: int
 
 
-@dataclass
-class _Item:
-    payload: Any
-    future: Future
-    enqueued: float       # time.monotonic() at submit
-    deadline: float | None  # time.monotonic() after which it is not computed
+class Ticket:
+    """One queued request. `outcome` is (output, BatchInfo) or a ServingError once it is decided."""
+
+    __slots__ = ("payload", "future", "enqueued", "deadline", "state", "outcome", "timer", "context")
+
+    def __init__(self, payload: Any, future: Any, enqueued: float, deadline: float | None):
+        self.payload = payload
+        self.future = future      # concurrent Future by default; whatever `deliver` resolves otherwise
+        self.enqueued = enqueued  # time.monotonic() at submit
+        self.deadline = deadline  # time.monotonic() after which it is not computed
+        self.state = QUEUED
+        self.outcome: Any = None
+        self.timer: Any = None    # the caller's deadline timer (the engine's asyncio TimerHandle)
+        self.context: Any = None  # the caller's own data (the engine's per-request fields)
 
 
 # run_batch(payloads) -> one output per payload, same order. Called on the worker thread only.
 RunBatch = Callable[[Sequence[Any]], Sequence[Any]]
 # on_batch(batch_size, compute_s, queue_waits_s) -> None: metrics hook, worker thread.
 OnBatch = Callable[[int, float, Sequence[float]], None]
+# deliver(tickets) -> None: the decided tickets of one batch, worker thread.
+Deliver = Callable[[list[Ticket]], None]
+
+
+def resolve_futures(tickets: list[Ticket]) -> None:
+    """The default `deliver`: each ticket's concurrent Future gets its outcome (if still pending)."""
+    for t in tickets:
+        try:
+            if isinstance(t.outcome, Exception):
+                t.future.set_exception(t.outcome)
+            else:
+                t.future.set_result(t.outcome)
+        except InvalidStateError:  # cancelled after the worker took it
+            pass
 
 
 class DynamicBatcher:
@@ -64,6 +95,7 @@ class DynamicBatcher:
         max_queue: int = 256,
         name: str = "model",
         on_batch: OnBatch | None = None,
+        deliver: Deliver = resolve_futures,
     ):
         if max_batch_size < 1:
             raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
@@ -77,8 +109,11 @@ class DynamicBatcher:
         self.max_queue = max_queue
         self.name = name
         self.on_batch = on_batch
-        self._queue: collections.deque[_Item] = collections.deque()
+        self.deliver = deliver
+        self._queue: collections.deque[Ticket] = collections.deque()  # may hold DROPPED tickets
+        self._live = 0                   # QUEUED tickets in _queue: what max_queue bounds
         self._cv = threading.Condition()
+        self._wake_at = 1                # the worker wants a notify once _live reaches this
         self._stopping = False
         self._accepting = True
         self._last_done = float("-inf")  # monotonic end of the previous batch
@@ -86,114 +121,155 @@ class DynamicBatcher:
         self._busy = False
         self._thread = threading.Thread(target=self._loop, name=f"batcher-{name}", daemon=True)
 
-    # ---- event-loop side -------------------------------------------------------------------
+    # ---- caller side -----------------------------------------------------------------------
     def start(self) -> None:
         self._thread.start()
 
     @property
     def depth(self) -> int:
-        """Requests waiting (not counting the batch being computed)."""
-        return len(self._queue)
+        """Requests waiting (not counting the batch being computed, nor discarded ones)."""
+        return self._live
 
     @property
     def idle(self) -> bool:
         with self._cv:
-            return not self._queue and not self._busy
+            return not self._live and not self._busy
 
-    def submit(self, payload: Any, deadline: float | None = None) -> Future:
-        """Queue one request; its future resolves to (output, BatchInfo) or a ServingError."""
-        fut: Future = Future()
+    def submit(self, payload: Any, deadline: float | None = None, future: Any = None) -> Ticket:
+        """Queue one request; ResourceExhausted / Unavailable when it cannot be queued. Without a
+        `future`, the ticket gets a concurrent Future whose cancel() discards it."""
+        own = future is None
+        ticket = Ticket(payload, Future() if own else future, time.monotonic(), deadline)
         with self._cv:
             if not self._accepting:
                 raise Unavailable(f"model {self.name}: server is shutting down")
-            if len(self._queue) >= self.max_queue:
+            if self._live >= self.max_queue:
                 raise ResourceExhausted(
                     f"model {self.name}: queue full ({self.max_queue} requests waiting); retry later")
-            self._queue.append(_Item(payload, fut, time.monotonic(), deadline))
-            self._cv.notify()
-        return fut
+            self._queue.append(ticket)
+            self._live += 1
+            if self._live >= self._wake_at:  # only wake a worker that waits for this many
+                self._cv.notify()
+        if own:
+            ticket.future.add_done_callback(lambda f: f.cancelled() and self.discard(ticket))
+        return ticket
+
+    def discard(self, ticket: Ticket) -> bool:
+        """Take a waiting ticket out of the queue (its request was cancelled or expired); False if
+        the worker already took it."""
+        with self._cv:
+            if ticket.state != QUEUED:
+                return False
+            ticket.state = DROPPED
+            self._live -= 1
+            return True
 
     def stop(self, drain: bool = True, timeout: float | None = None) -> None:
         """Refuse new requests; compute the queued ones (drain) or fail them Unavailable; join."""
+        failed: list[Ticket] = []
         with self._cv:
             self._accepting = False
             self._stopping = True
             if not drain:
                 while self._queue:
-                    item = self._queue.popleft()
-                    if item.future.set_running_or_notify_cancel():
-                        item.future.set_exception(Unavailable(f"model {self.name}: server stopped"))
+                    t = self._queue.popleft()
+                    if t.state == QUEUED:
+                        t.state, t.outcome = TAKEN, Unavailable(f"model {self.name}: server stopped")
+                        failed.append(t)
+                self._live = 0
             self._cv.notify_all()
+        if failed:
+            self.deliver(failed)
         if self._thread.is_alive():
             self._thread.join(timeout)
 
     # ---- worker thread ---------------------------------------------------------------------
-    def _take_batch(self) -> list[_Item] | None:
-        """Block until a batch should go (see module docstring); None when stopped and empty."""
+    def _first_live(self) -> Ticket | None:
+        """Drop discarded tickets from the head of the queue; the oldest waiting one (lock held)."""
+        q = self._queue
+        while q and q[0].state == DROPPED:
+            q.popleft()
+        return q[0] if q else None
+
+    def _take_batch(self) -> tuple[list[Ticket], list[Ticket]] | None:
+        """Block until a batch should go (see module docstring) -> (batch, expired); None when
+        stopped and empty."""
         with self._cv:
-            while not self._queue:
+            while (first := self._first_live()) is None:
                 if self._stopping:
                     return None
+                self._wake_at = 1
                 self._cv.wait()
-            first = self._queue[0].enqueued
-            under_load = first - self._last_done <= self.max_delay_s
+            under_load = first.enqueued - self._last_done <= self.max_delay_s
             if under_load and not self._stopping:
                 target = min(self._last_size, self.max_batch_size)
-                go_at = max(first, self._last_done) + self.max_delay_s
-                while len(self._queue) < target and not self._stopping:
+                go_at = max(first.enqueued, self._last_done) + self.max_delay_s
+                while self._live < target and not self._stopping:
                     remaining = go_at - time.monotonic()
                     if remaining <= 0:
                         break
+                    self._wake_at = target
                     self._cv.wait(remaining)
-            n = min(len(self._queue), self.max_batch_size)
-            batch = [self._queue.popleft() for _ in range(n)]
+            self._wake_at = 1 << 62  # busy: submit need not notify, the worker looks when done
+            now = time.monotonic()
+            batch: list[Ticket] = []
+            expired: list[Ticket] = []
+            q = self._queue
+            while q and len(batch) < self.max_batch_size:
+                t = q.popleft()
+                if t.state != QUEUED:
+                    continue
+                t.state = TAKEN
+                self._live -= 1
+                if t.deadline is not None and now > t.deadline:  # takes no slot
+                    t.outcome = DeadlineExceeded(f"deadline passed after {(now - t.enqueued) * 1e3:.1f} ms "
+                                                 f"in the queue of model {self.name}; not computed")
+                    expired.append(t)
+                else:
+                    batch.append(t)
             self._busy = True
-            return batch
+            return batch, expired
 
     def _loop(self) -> None:
         while True:
-            items = self._take_batch()
-            if items is None:
+            taken = self._take_batch()
+            if taken is None:
                 return
+            batch, expired = taken
             try:
-                self._run(items)
+                if expired:
+                    self.deliver(expired)
+                if batch:
+                    self._run(batch)
+            except Exception:  # a failing deliver hook must not kill the worker
+                log.exception("model %s: delivering results failed", self.name)
             finally:
                 with self._cv:
                     self._busy = False
                     self._last_done = time.monotonic()
 
-    def _run(self, items: list[_Item]) -> None:
-        now = time.monotonic()
-        live: list[_Item] = []
-        for item in items:
-            if not item.future.set_running_or_notify_cancel():
-                continue  # cancelled while queued: its stream is gone
-            if item.deadline is not None and now > item.deadline:
-                waited_ms = (now - item.enqueued) * 1e3
-                item.future.set_exception(DeadlineExceeded(
-                    f"deadline passed after {waited_ms:.1f} ms in the queue of model {self.name}; not computed"))
-                continue
-            live.append(item)
-        if not live:
-            return
+    def _run(self, batch: list[Ticket]) -> None:
+        n = len(batch)
         t0 = time.monotonic()
         try:
-            outputs = self.run_batch([item.payload for item in live])
-            if len(outputs) != len(live):
-                raise RuntimeError(f"run_batch returned {len(outputs)} outputs for {len(live)} inputs")
+            outputs = self.run_batch([t.payload for t in batch])
+            if len(outputs) != n:
+                raise RuntimeError(f"run_batch returned {len(outputs)} outputs for {n} inputs")
         except Exception as exc:  # the server must not die of one batch: fail its requests
-            log.exception("model %s: batch of %d failed", self.name, len(live))
+            log.exception("model %s: batch of %d failed", self.name, n)
             err = InternalError(f"model {self.name}: inference failed ({type(exc).__name__})")
-            for item in live:
-                item.future.set_exception(err)
+            for t in batch:
+                t.outcome = err
+            self.deliver(batch)
             return
         compute_s = time.monotonic() - t0
-        waits = [t0 - item.enqueued for item in live]
-        self._last_size = len(live)
-        for item, out, wait in zip(live, outputs, waits):
-            item.future.set_result((out, BatchInfo(wait, compute_s, len(live))))
+        waits = [t0 - t.enqueued for t in batch]
+        self._last_size = n
+        for t, out, wait in zip(batch, outputs, waits):
+            t.outcome = (out, BatchInfo(wait, compute_s, n))
+        self.deliver(batch)
         if self.on_batch is not None:
             try:
-                self.on_batch(len(live), compute_s, waits)
+                self.on_batch(n, compute_s, waits)
             except Exception:
                 log.exception("model %s: on_batch hook failed", self.name)

@@ -6,8 +6,12 @@ A transport (the gRPC servicer, a zenoh bridge) does, per stream:
     ...
     engine.close_stream(sid)        # always, however the stream ended: frees its histories
 `submit` raises a `ServingError` (typed gRPC code + one line) for a failed request and never
-anything else for a request's fault. All calls happen on the event loop thread; the forward
-passes run on each model's batcher thread.
+anything else for a request's fault. A pipelining transport calls the synchronous `enqueue`
+instead and awaits the returned ticket's future later (`abandon(ticket)` if it stops waiting).
+All calls happen on the event loop thread; the forward passes run on each model's batcher thread,
+which hands each finished batch back to the loop in one `call_soon_threadsafe`, where the batch's
+futures are resolved together. A request with a deadline has a loop timer that answers it
+DEADLINE_EXCEEDED at that deadline and takes it out of its batcher's queue.
 
 History rule: a request refused before it is queued (bad input, unknown model, queue full,
 shutting down) leaves the stream's history untouched; a queued request counts as seen even if
@@ -25,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flowpolicy.policy.history import ObservationHistory
-from flowpolicy.server.batcher import DynamicBatcher
+from flowpolicy.server.batcher import DynamicBatcher, Ticket
 from flowpolicy.server.codec import ActInput, resolve_model
 from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted, Unavailable
 from flowpolicy.server.metrics import ServerMetrics
@@ -66,6 +70,16 @@ class _Stream:
     histories: dict[str, ObservationHistory] = field(default_factory=dict)
 
 
+class _Request:
+    """What the engine keeps of a queued request (Ticket.context)."""
+
+    __slots__ = ("request_id", "model", "version", "received", "history_reset", "finished")
+
+    def __init__(self, request_id: str, model: str, version: str, received: float, history_reset: bool):
+        self.request_id, self.model, self.version = request_id, model, version
+        self.received, self.history_reset, self.finished = received, history_reset, False
+
+
 class Engine:
     def __init__(self, models: Mapping[str, ServedModel], options: BatchingOptions = BatchingOptions(),
                  metrics: ServerMetrics | None = None):
@@ -79,13 +93,14 @@ class Engine:
             name: DynamicBatcher(
                 m.run_batch, max_batch_size=options.max_batch_size, max_delay_s=options.max_delay_s,
                 max_queue=options.max_queue, name=name,
-                on_batch=metrics.batch_hook(name) if metrics else None)
+                on_batch=metrics.batch_hook(name) if metrics else None, deliver=self._deliver)
             for name, m in self.models.items()
         }
         if metrics:
             for name, b in self.batchers.items():
                 metrics.track_queue(name, b)
                 metrics.set_model_info(self.models[name].description)
+        self._loop: asyncio.AbstractEventLoop | None = None  # the loop the requests come from
         self._streams: dict[int, _Stream] = {}
         self._ids = itertools.count(1)
         self._in_flight = 0
@@ -95,6 +110,10 @@ class Engine:
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
+        try:
+            self._bind_loop()
+        except RuntimeError:  # started outside a loop: bound at the first request
+            pass
         for b in self.batchers.values():
             b.start()
 
@@ -140,12 +159,15 @@ class Engine:
         """Requests submitted and not yet answered."""
         return self._in_flight
 
-    async def submit(self, sid: int, inp: ActInput, *, received: float | None = None,
-                     deadline: float | None = None) -> ActResult:
-        """One request through its stream's history and its model's batcher.
+    def enqueue(self, sid: int, inp: ActInput, *, received: float | None = None,
+                deadline: float | None = None) -> Ticket | ActResult:
+        """The synchronous half of a request: history, admission, queueing (on the event loop).
 
-        received: time.monotonic() when the transport got the message (default: now);
-        deadline: an extra monotonic deadline from the transport (e.g. the stream's own).
+        -> an ActResult at once (observe-only), or the queued Ticket, whose `future` (an asyncio
+        future) resolves to an ActResult or raises a ServingError; a transport that stops waiting for
+        it calls `abandon(ticket)`. Raises ServingError for a request refused before it is queued.
+        received: time.monotonic() when the transport got the message (default: now); the request's
+        timeout_s counts from it. deadline: an extra monotonic deadline (e.g. the stream's own).
         """
         received = time.monotonic() if received is None else received
         if self.draining:
@@ -153,48 +175,109 @@ class Engine:
         stream = self._streams.get(sid)
         if stream is None:
             raise Unavailable("stream is closed")
-        model = self.models[inp.model]
-        batcher = self.batchers[inp.model]
+        name = inp.model
+        model = self.models[name]
+        batcher = self.batchers[name]
         if batcher.depth >= batcher.max_queue:  # checked before touching the history (see module doc)
-            raise ResourceExhausted(f"model {inp.model}: queue full ({batcher.max_queue} requests waiting); "
+            raise ResourceExhausted(f"model {name}: queue full ({batcher.max_queue} requests waiting); "
                                     "retry later")
-        hist = stream.histories.get(inp.model)
+        hist = stream.histories.get(name)
         reset = hist is None or inp.reset or len(hist) == 0
         if hist is None:
-            hist = stream.histories[inp.model] = ObservationHistory(model.spec.n_obs_steps)
+            hist = stream.histories[name] = ObservationHistory(model.spec.n_obs_steps)
         if reset:
             hist.reset()
         hist.push(inp.points, inp.agent_pos)
+        version = model.description.version
         if inp.observe_only:
             return ActResult(
-                request_id=inp.request_id, model=inp.model, version=model.description.version,
+                request_id=inp.request_id, model=name, version=version,
                 actions=np.zeros((0, model.spec.action_dim), np.float32), queue_wait_s=0.0, compute_s=0.0,
-                server_s=time.monotonic() - received, batch_size=0, history_reset=reset, observe_only=True,
-            )
-        points, agent_pos = hist.stacked()  # fresh arrays: safe to hand to the worker thread
+                server_s=time.monotonic() - received, batch_size=0, history_reset=reset, observe_only=True)
         if inp.timeout_s is not None:
             req_deadline = received + inp.timeout_s
             deadline = req_deadline if deadline is None else min(deadline, req_deadline)
-        fut = batcher.submit(Payload(points, agent_pos, inp.noise_seed), deadline)
+        points, agent_pos = hist.frames()  # the read-only frames themselves; the worker copies them once
+        loop = self._loop or self._bind_loop()
+        ticket = batcher.submit(Payload(points, agent_pos, inp.noise_seed), deadline, loop.create_future())
+        ticket.context = _Request(inp.request_id, name, version, received, reset)
+        if deadline is not None:  # answered at its deadline even while the worker is busy
+            ticket.timer = loop.call_at(deadline, self._expire, ticket)
         self._in_flight += 1
         self._idle.clear()
+        return ticket
+
+    async def submit(self, sid: int, inp: ActInput, *, received: float | None = None,
+                     deadline: float | None = None) -> ActResult:
+        """One request through its stream's history and its model's batcher (see `enqueue`)."""
+        ticket = self.enqueue(sid, inp, received=received, deadline=deadline)
+        if isinstance(ticket, ActResult):
+            return ticket
         try:
-            waiting = asyncio.wrap_future(fut)
-            if deadline is None:
-                actions, info = await waiting
-            else:  # answer at the deadline even while the worker is busy; a queued request is dropped
-                try:
-                    actions, info = await asyncio.wait_for(waiting, max(0.0, deadline - time.monotonic()))
-                except asyncio.TimeoutError:
-                    waited_ms = (time.monotonic() - received) * 1e3
-                    raise DeadlineExceeded(f"model {inp.model}: no result within the deadline "
-                                           f"({waited_ms:.0f} ms after arrival)") from None
-        finally:
-            self._in_flight -= 1
-            if self._in_flight == 0:
-                self._idle.set()
-        return ActResult(
-            request_id=inp.request_id, model=inp.model, version=model.description.version,
-            actions=actions, queue_wait_s=info.queue_wait_s, compute_s=info.compute_s,
-            server_s=time.monotonic() - received, batch_size=info.batch_size, history_reset=reset,
-        )
+            return await ticket.future
+        except asyncio.CancelledError:
+            self.abandon(ticket)
+            raise
+
+    def abandon(self, ticket: Ticket) -> None:
+        """Nobody waits for this request any more (its stream is gone): a queued one leaves the queue
+        and its capacity count now and is never computed."""
+        self.batchers[ticket.context.model].discard(ticket)
+        if not ticket.future.done():
+            ticket.future.cancel()
+        self._finish(ticket)
+
+    # ---- event-loop side of the batchers ------------------------------------------------------
+    def _bind_loop(self) -> asyncio.AbstractEventLoop:
+        self._loop = asyncio.get_running_loop()
+        return self._loop
+
+    def _deliver(self, tickets: list[Ticket]) -> None:
+        """Batcher worker thread: one batch's decided tickets -> one wake-up of the event loop."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self._settle, tickets)
+
+    def _settle(self, tickets: list[Ticket]) -> None:
+        """Event loop: resolve the futures of one batch (those not expired or abandoned meanwhile)."""
+        now = time.monotonic()
+        for t in tickets:
+            fut = t.future
+            if not fut.done():
+                out = t.outcome
+                if isinstance(out, Exception):
+                    fut.set_exception(out)
+                else:
+                    actions, info = out
+                    c = t.context
+                    fut.set_result(ActResult(
+                        request_id=c.request_id, model=c.model, version=c.version, actions=actions,
+                        queue_wait_s=info.queue_wait_s, compute_s=info.compute_s, server_s=now - c.received,
+                        batch_size=info.batch_size, history_reset=c.history_reset))
+            self._finish(t)
+
+    def _expire(self, ticket: Ticket) -> None:
+        """Event loop, at the ticket's deadline: answer DEADLINE_EXCEEDED now; a queued request leaves
+        the queue (a running one's result is dropped when it comes)."""
+        ticket.timer = None
+        if ticket.future.done():
+            return
+        c = ticket.context
+        self.batchers[c.model].discard(ticket)
+        waited_ms = (time.monotonic() - c.received) * 1e3
+        ticket.future.set_exception(DeadlineExceeded(
+            f"model {c.model}: no result within the deadline ({waited_ms:.0f} ms after arrival)"))
+        self._finish(ticket)
+
+    def _finish(self, ticket: Ticket) -> None:
+        """Once per ticket, however it ended: stop its timer, count it out of the in-flight total."""
+        c = ticket.context
+        if c.finished:
+            return
+        c.finished = True
+        if ticket.timer is not None:
+            ticket.timer.cancel()
+            ticket.timer = None
+        self._in_flight -= 1
+        if self._in_flight == 0:
+            self._idle.set()

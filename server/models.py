@@ -1,9 +1,10 @@
 """A served model: a loaded checkpoint, its batch forward pass and its public description.
 
 `ServedModel.run_batch(payloads)` is what the model's batcher calls on its worker thread: it
-stacks the payloads into preallocated (max_batch_size, ...) buffers, runs one forward pass of the
-chosen backend (an ONNX Runtime session, or `Policy.predict_action` under `torch.inference_mode()`)
-and returns one (executed_steps, Da) float32 array per payload.
+writes each payload's history frames straight into preallocated (max_batch_size, ...) buffers (one
+copy per frame: the history is never stacked on its own first), runs one forward pass of the chosen
+backend (an ONNX Runtime session reading numpy views of those buffers, or `Policy.predict_action`
+under `torch.inference_mode()`) and returns one (executed_steps, Da) float32 array per payload.
 """
 
 from __future__ import annotations
@@ -55,10 +56,13 @@ class ModelDescription:
 
 @dataclass(frozen=True)
 class Payload:
-    """One request's input to a forward pass: its stacked history and optional noise seed."""
+    """One request's input to a forward pass: its history, oldest frame first, and optional noise seed.
 
-    points: np.ndarray     # (To, N, 3) float32
-    agent_pos: np.ndarray  # (To, Ds) float32
+    points / agent_pos: a (To, N, 3) / (To, Ds) float32 array, or a sequence of To frames (N, 3) /
+    (Ds,) (the engine hands over the history's own read-only frames, not a stacked copy)."""
+
+    points: Sequence[np.ndarray] | np.ndarray
+    agent_pos: Sequence[np.ndarray] | np.ndarray
     noise_seed: int | None
 
 
@@ -119,6 +123,8 @@ class ServedModel:
         self._noise = torch.empty((max_batch_size, s.horizon, s.action_dim), dtype=torch.float32)
         if self.device.type == "cuda":  # pinned memory makes the host->device copy asynchronous
             self._points, self._agent, self._noise = (t.pin_memory() for t in (self._points, self._agent, self._noise))
+        # numpy views of the same memory: rows are written with numpy's copy (no torch op per row)
+        self._points_np, self._agent_np, self._noise_np = (t.numpy() for t in (self._points, self._agent, self._noise))
         self._rng = torch.Generator().manual_seed(seed)  # noise for requests without a seed
         self.description = ModelDescription(
             name=self.name, n_points=s.n_points, state_dim=s.state_dim, action_dim=s.action_dim,
@@ -138,15 +144,17 @@ class ServedModel:
         """B payloads -> B arrays (executed_steps, Da) float32, one forward pass."""
         b = len(payloads)
         s = self.spec
+        pts, agent, noise = self._points_np, self._agent_np, self._noise_np
+        self._noise[:b].normal_(generator=self._rng)  # one draw for the batch; seeded rows overwritten below
         for i, p in enumerate(payloads):
-            self._points[i].copy_(torch.from_numpy(p.points))
-            self._agent[i].copy_(torch.from_numpy(p.agent_pos))
-            if p.noise_seed is None:
-                self._noise[i].normal_(generator=self._rng)
-            else:
+            for t, frame in enumerate(p.points):
+                pts[i, t] = frame
+            for t, frame in enumerate(p.agent_pos):
+                agent[i, t] = frame
+            if p.noise_seed is not None:
                 self._noise[i].copy_(noise_for_seed(p.noise_seed, s.horizon, s.action_dim))
         if self.onnx is not None:  # numpy views of the buffers go straight to the session (no copy)
-            out = self.onnx.run(self._points[:b].numpy(), self._agent[:b].numpy(), self._noise[:b].numpy())
+            out = self.onnx.run(pts[:b], agent[:b], noise[:b])
             return [out[i] for i in range(b)]
         dev = self.device
         nb = dev.type == "cuda"

@@ -1,8 +1,8 @@
 """The gRPC PolicyService: a thin layer between flowpolicy.v1 messages and the Engine.
 
-Act streams are pipelined: a reader task decodes and submits each request as it arrives (so a
-client may have several requests in flight on one stream, up to PIPELINE_DEPTH), and the
-handler answers them strictly in request order. Every request gets a response carrying its
+Act streams are pipelined: a reader task decodes and queues each request as it arrives (so a
+client may have several requests in flight on one stream, up to PIPELINE_DEPTH), with no task
+of its own per request, and the handler answers them strictly in request order. Every request gets a response carrying its
 request id and a status; a failed request never ends the stream. Unexpected exceptions are
 logged here with their traceback and reach the client as INTERNAL with one short line.
 
@@ -22,6 +22,7 @@ import time
 import grpc
 from google.protobuf.message import DecodeError
 
+from flowpolicy.server.batcher import Ticket
 from flowpolicy.server.codec import decode_act_request, encode_tensor
 from flowpolicy.server.engine import ActResult, Engine
 from flowpolicy.server.errors import ServingError
@@ -132,11 +133,11 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         sid = self.engine.open_stream()
         if self.metrics:
             self.metrics.stream_opened(TRANSPORT)
-        queue: asyncio.Queue = asyncio.Queue()
+        queue: asyncio.Queue = asyncio.Queue()  # ActResponse (ready) | Ticket (queued) | sentinels
         slots = asyncio.Semaphore(PIPELINE_DEPTH)
         self._streams.add(queue)
         reader = asyncio.create_task(self._read(sid, request_iterator, context, queue, slots))
-        current: asyncio.Task | None = None
+        current: Ticket | None = None
         try:
             if self.engine.draining:
                 queue.put_nowait(_DRAIN)
@@ -151,25 +152,28 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                 if item is _DRAIN:
                     # Answer what was already submitted, then tell the client to go elsewhere.
                     while not queue.empty():
-                        current = queue.get_nowait()
-                        if isinstance(current, asyncio.Task):
-                            yield await current
+                        item = queue.get_nowait()
+                        if isinstance(item, (Ticket, pb.ActResponse)):
+                            current = item if isinstance(item, Ticket) else None
+                            yield await self._response(item)
+                    current = None
                     context.set_code(grpc.StatusCode.UNAVAILABLE)
                     context.set_details("server is shutting down; reconnect to another replica")
                     break
-                current = item
-                response = await current
+                current = item if isinstance(item, Ticket) else None
+                response = await self._response(item)
+                current = None
                 slots.release()
                 yield response
         finally:
             self._streams.discard(queue)
             reader.cancel()
-            if isinstance(current, asyncio.Task):
-                current.cancel()
-            while not queue.empty():  # the stream is gone: drop its queued work (not computed)
-                task = queue.get_nowait()
-                if isinstance(task, asyncio.Task):
-                    task.cancel()
+            if current is not None:
+                self.engine.abandon(current)
+            while not queue.empty():  # the stream is gone: its queued work leaves the queues, not computed
+                item = queue.get_nowait()
+                if isinstance(item, Ticket):
+                    self.engine.abandon(item)
             self.engine.close_stream(sid)
             if self.metrics:
                 self.metrics.stream_closed(TRANSPORT)
@@ -177,11 +181,11 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
     async def _read(self, sid: int, request_iterator, context, queue: asyncio.Queue, slots) -> None:
         try:
             async for msg in request_iterator:
-                received = time.monotonic()
+                received = time.monotonic()  # the request's budget counts from here
                 remaining = context.time_remaining()
                 deadline = received + remaining if remaining is not None else None
                 await slots.acquire()
-                queue.put_nowait(asyncio.create_task(self._answer(sid, msg, received, deadline)))
+                queue.put_nowait(self._start(sid, msg, received, deadline))
         except asyncio.CancelledError:
             raise
         except DecodeError:  # bytes that are no ActRequest: there is no request id to answer
@@ -192,26 +196,45 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         finally:
             queue.put_nowait(_END)
 
-    async def _answer(self, sid: int, msg: pb.ActRequest, received: float, deadline: float | None) -> pb.ActResponse:
-        """One request -> its response; never raises for a request's fault."""
+    def _start(self, sid: int, msg, received: float, deadline: float | None) -> pb.ActResponse | Ticket:
+        """Decode and queue one request (synchronously, no task per request) -> its answer if it is
+        already decided (refused, observe-only), else its ticket. Never raises for a request's fault."""
         if type(msg) is Oversized:
             if self.metrics:
                 self.metrics.request_too_large(TRANSPORT)
             return self._error(msg.request_id, None, grpc.StatusCode.INVALID_ARGUMENT,
                                f"request: expected at most {self.max_request_bytes} bytes (the server's "
                                f"--max-request-bytes), got {msg.nbytes} bytes")
-        rid = msg.request_id[:128]
-        label = self._model_label(msg.model)
         try:
             inp = decode_act_request(msg, self.engine.obs_specs)
-            result = await self.engine.submit(sid, inp, received=received, deadline=deadline)
+            r = self.engine.enqueue(sid, inp, received=received, deadline=deadline)
         except ServingError as e:
-            return self._error(rid, label, e.code, e.message)
+            return self._error(msg.request_id[:128], self._model_label(msg.model), e.code, e.message)
+        except Exception:
+            log.exception("stream %d: request %r failed", sid, msg.request_id[:128])
+            return self._error(msg.request_id[:128], self._model_label(msg.model), grpc.StatusCode.INTERNAL,
+                               "internal server error (logged on the server)")
+        if isinstance(r, ActResult):  # observe-only: answered at once
+            if self.metrics:
+                self.metrics.observe_request(r.model, TRANSPORT, "OK", r.latency_s)
+            return ok_response(r)
+        return r
+
+    async def _response(self, item: pb.ActResponse | Ticket) -> pb.ActResponse:
+        """A queued request's answer, once its ticket's future is decided; never raises for its fault."""
+        if not isinstance(item, Ticket):
+            return item
+        c = item.context
+        try:
+            result = await item.future
+        except ServingError as e:
+            return self._error(c.request_id, c.model, e.code, e.message)
         except asyncio.CancelledError:
             raise
         except Exception:
-            log.exception("stream %d: request %r failed", sid, rid)
-            return self._error(rid, label, grpc.StatusCode.INTERNAL, "internal server error (logged on the server)")
+            log.exception("request %r failed", c.request_id)
+            return self._error(c.request_id, c.model, grpc.StatusCode.INTERNAL,
+                               "internal server error (logged on the server)")
         if self.metrics:
             self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
         return ok_response(result)

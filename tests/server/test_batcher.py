@@ -33,6 +33,11 @@ class GatedDoubler:
         return [2 * p for p in payloads]
 
 
+def submit(b: DynamicBatcher, payload, deadline=None):
+    """Queue one payload; its concurrent Future (the batcher's default delivery)."""
+    return b.submit(payload, deadline).future
+
+
 @pytest.fixture
 def make():
     made = []
@@ -50,7 +55,7 @@ def make():
 def test_lone_request_at_idle_goes_at_once(make):
     model = GatedDoubler()
     b = make(model, max_batch_size=8, max_delay_s=0.5)  # a wait for company would take 0.5 s
-    out, info = b.submit(21).result(5)
+    out, info = submit(b, 21).result(5)
     assert out == 42 and info.batch_size == 1
     assert info.queue_wait_s < 0.25
 
@@ -58,9 +63,9 @@ def test_lone_request_at_idle_goes_at_once(make):
 def test_requests_queued_during_a_pass_share_the_next_one(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=32, max_delay_s=0.005)
-    first = b.submit(0)
+    first = submit(b, 0)
     assert model.entered.wait(5)          # the worker is busy with [0]
-    futs = [b.submit(i) for i in range(1, 11)]
+    futs = [submit(b, i) for i in range(1, 11)]
     model.gate.set()
     assert first.result(5)[1].batch_size == 1
     results = [f.result(5) for f in futs]
@@ -72,9 +77,9 @@ def test_requests_queued_during_a_pass_share_the_next_one(make):
 def test_max_batch_size_caps_each_pass(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=4, max_delay_s=0.0)
-    b.submit(-1)
+    submit(b, -1)
     assert model.entered.wait(5)
-    futs = [b.submit(i) for i in range(10)]
+    futs = [submit(b, i) for i in range(10)]
     model.gate.set()
     assert [f.result(5)[0] for f in futs] == [2 * i for i in range(10)]
     assert [len(x) for x in model.batches] == [1, 4, 4, 2]
@@ -84,13 +89,13 @@ def test_under_load_waits_at_most_max_delay_for_the_previous_batch_size(make):
     model = GatedDoubler(gated=True)
     delay = 0.2
     b = make(model, max_batch_size=8, max_delay_s=delay)
-    b.submit(-1)
+    submit(b, -1)
     assert model.entered.wait(5)
-    futs = [b.submit(i) for i in range(4)]
+    futs = [submit(b, i) for i in range(4)]
     model.gate.set()
     [f.result(5) for f in futs]           # a batch of 4 ran: the batcher now expects 4 clients back
     t0 = time.monotonic()
-    lone = b.submit(99)                   # only one comes back
+    lone = submit(b, 99)                   # only one comes back
     out, info = lone.result(5)
     waited = time.monotonic() - t0
     assert out == 198 and info.batch_size == 1
@@ -100,13 +105,13 @@ def test_under_load_waits_at_most_max_delay_for_the_previous_batch_size(make):
 def test_under_load_goes_as_soon_as_the_expected_batch_is_there(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=8, max_delay_s=5.0)  # a timeout would show as a 5 s wait
-    b.submit(-1)
+    submit(b, -1)
     assert model.entered.wait(5)
-    futs = [b.submit(i) for i in range(3)]
+    futs = [submit(b, i) for i in range(3)]
     model.gate.set()
     assert {f.result(5)[1].batch_size for f in futs} == {3}  # the batcher now expects 3 clients back
     t0 = time.monotonic()
-    futs = [b.submit(i) for i in range(3)]
+    futs = [submit(b, i) for i in range(3)]
     assert {f.result(5)[1].batch_size for f in futs} == {3}
     assert time.monotonic() - t0 < 2.0
 
@@ -114,24 +119,24 @@ def test_under_load_goes_as_soon_as_the_expected_batch_is_there(make):
 def test_full_queue_refuses_with_resource_exhausted(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=2, max_delay_s=0.0, max_queue=3)
-    b.submit(0)
+    submit(b, 0)
     assert model.entered.wait(5)
-    queued = [b.submit(i) for i in range(3)]
+    queued = [submit(b, i) for i in range(3)]
     with pytest.raises(ResourceExhausted, match="queue full"):
-        b.submit(99)
+        submit(b, 99)
     model.gate.set()
     assert [f.result(5)[0] for f in queued] == [0, 2, 4]
-    assert b.submit(5).result(5)[0] == 10  # room again
+    assert submit(b, 5).result(5)[0] == 10  # room again
 
 
 def test_expired_and_cancelled_requests_are_not_computed(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=8, max_delay_s=0.0)
-    b.submit(0)
+    submit(b, 0)
     assert model.entered.wait(5)
-    expired = b.submit(1, deadline=time.monotonic() + 0.05)
-    cancelled = b.submit(2)
-    alive = b.submit(3, deadline=time.monotonic() + 60)
+    expired = submit(b, 1, deadline=time.monotonic() + 0.05)
+    cancelled = submit(b, 2)
+    alive = submit(b, 3, deadline=time.monotonic() + 60)
     assert cancelled.cancel()
     time.sleep(0.1)  # let the first deadline pass while the worker is busy
     model.gate.set()
@@ -145,14 +150,14 @@ def test_a_failing_batch_fails_its_requests_and_the_worker_goes_on(make):
     model = GatedDoubler(fail_on=13)
     b = make(model, max_batch_size=8, max_delay_s=0.0)
     with pytest.raises(InternalError, match="inference failed"):
-        b.submit(13).result(5)
-    assert b.submit(4).result(5)[0] == 8
+        submit(b, 13).result(5)
+    assert submit(b, 4).result(5)[0] == 8
 
 
 def test_stop_drains_queued_requests_then_refuses(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=2, max_delay_s=0.0)
-    futs = [b.submit(i) for i in range(5)]
+    futs = [submit(b, i) for i in range(5)]
     assert model.entered.wait(5)
     stopper = threading.Thread(target=b.stop, kwargs={"drain": True, "timeout": 10})
     stopper.start()
@@ -161,7 +166,7 @@ def test_stop_drains_queued_requests_then_refuses(make):
     done, _ = wait(futs, 5)
     assert sorted(f.result()[0] for f in done) == [0, 2, 4, 6, 8]
     with pytest.raises(Unavailable):
-        b.submit(1)
+        submit(b, 1)
 
 
 def test_concurrent_producers_every_result_reaches_its_caller(make):
@@ -172,7 +177,7 @@ def test_concurrent_producers_every_result_reaches_its_caller(make):
     def producer(k: int) -> None:
         for i in range(50):
             x = k * 1000 + i
-            results[x] = b.submit(x).result(10)[0]
+            results[x] = submit(b, x).result(10)[0]
 
     threads = [threading.Thread(target=producer, args=(k,)) for k in range(8)]
     for t in threads:
