@@ -285,6 +285,20 @@ def _next_lines(lay: Layout, results: dict[Run, dict], tasks: list[str]) -> list
             + ["", "Its runs trained on:", ""] + _machine_lines(runs) + [""])
 
 
+# docs/RESULTS.md is rebuilt whole from the result JSONs, except for the part people write between these
+# markers (runs outside the matrix, such as the README's commands as printed), which each rebuild keeps.
+HAND_WRITTEN = ("<!-- hand-written: kept by fp-bench results -->", "<!-- end of the hand-written part -->")
+
+
+def hand_written(report: Path) -> list[str]:
+    """The lines between the HAND_WRITTEN markers of an existing report, markers included ([] if none)."""
+    text = report.read_text() if report.is_file() else ""
+    start, end = (text.find(m) for m in HAND_WRITTEN)
+    if start < 0 or end < start:
+        return []
+    return text[start:end + len(HAND_WRITTEN[1])].split("\n") + [""]
+
+
 def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str] | None = None,
           command: str = "fp-bench results") -> Path:
     """Write lay.report from lay.docs' JSONs; `command` is what runs this matrix (pending runs are listed with it)."""
@@ -337,6 +351,7 @@ def build(lay: Layout, declared: list[Run], s: Settings, shipped: dict[Run, str]
     out += ["## Against the goal", ""] + _goal_lines(results, tasks) + [""]
     if FINDINGS and results and all(rec["settings"] == Settings().to_dict() for rec in results.values()):
         out += ["## Findings", ""] + [f"- {f}" for f in FINDINGS] + [""]
+    out += hand_written(lay.report)
     probes = load_probes(lay.docs / "probes")
     if probes:
         out += ["## Choosing settings on validation layouts", "",

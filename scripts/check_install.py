@@ -27,9 +27,12 @@ def requirements(extras: list[str]) -> list[tuple[str, str]]:
     except ImportError:
         return [(r, e) for e in ["", *extras] for r in metadata.requires(DIST) or []]
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    groups = project.get("optional-dependencies", {})
     reqs = [(r, "") for r in project["dependencies"]]
     for extra in extras:
-        reqs += [(r, extra) for r in project.get("optional-dependencies", {})[extra]]
+        if extra not in groups:
+            raise SystemExit(f"check_install: error: pyproject.toml has no extra {extra!r} ({', '.join(groups)})")
+        reqs += [(r, extra) for r in groups[extra]]
     return reqs
 
 

@@ -181,6 +181,19 @@ def test_report_only_with_no_results(tmp_path):
     assert "| door-open | pending | pending | pending |" in text
 
 
+def test_rebuilding_the_report_keeps_its_hand_written_part(tmp_path):
+    report = tmp_path / "R.md"
+    start, end = results_report.HAND_WRITTEN
+    report.write_text(f"# old\n{start}\n## A run outside the matrix\n\n| a | b |\n{end}\nold generated text\n")
+    argv = ["--work", str(tmp_path / "w"), "--docs", str(tmp_path / "d"), "--report", str(report), "--report-only",
+            "--ship", "none"]
+    for _ in range(2):
+        assert results.main(argv) == 0
+        text = report.read_text()
+        assert text.count(start) == 1 and text.count("## A run outside the matrix\n\n| a | b |\n") == 1
+        assert "old generated text" not in text and text.index(start) > text.index("## Summary")
+
+
 def test_shipped_run_also_has_the_per_call_figure(pipeline):
     rec = json.loads((pipeline / "docs" / "door-open__flowpolicy__s0.json").read_text())
     pc = rec["per_call"]

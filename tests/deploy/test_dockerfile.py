@@ -36,8 +36,9 @@ def _image_commands(target: str) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def ci_commands() -> list[list[str]]:
-    # .ci/run installs through scripts/install.sh; both must exist and CI must really call it.
-    assert "scripts/install.sh" in (REPO / ".ci" / "run").read_text(), ".ci/run no longer runs scripts/install.sh"
+    # .ci/run runs scripts/test.sh, which installs through scripts/install.sh; CI must really call them.
+    assert "scripts/test.sh" in (REPO / ".ci" / "run").read_text(), ".ci/run no longer runs scripts/test.sh"
+    assert "scripts/install.sh" in (REPO / "scripts" / "test.sh").read_text(), "test.sh no longer runs install.sh"
     path = REPO / "scripts" / "install.sh"
     assert path.is_file(), "scripts/install.sh is missing: the Dockerfile's install steps are checked against it"
     return shell_commands(path.read_text())
@@ -93,8 +94,9 @@ def test_apt_packages_match_ci(target, ci_commands):
 
 def test_reads_the_ci_script_forms():
     commands = shell_commands('set -e\nsudo apt-get install -y --no-install-recommends a b \\\n c >/dev/null 2>&1\n'
+                              '[ "$mode" = test ] && ensure_debs d   # scripts/python_env.sh\n'
                               'python -m pip install -q torch==2.13.0 && pip install -e ".[dev]"  # x\n')
-    assert apt_packages(commands) == {"a", "b", "c"}
+    assert apt_packages(commands) == {"a", "b", "c", "d"}
     installs = pip_installs(commands)
     assert installs[0].requirements == ("torch==2.13.0",) and not installs[0].editable
     assert installs[1].editable and project_path(installs[1].requirements[0]) == (".", {"dev"})
