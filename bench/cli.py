@@ -68,6 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--plot", default="throughput.png")
     tp.add_argument("--json")
 
+    ov = sub.add_parser("overload", help="goodput of one fp-serve under overload, with and without short budgets")
+    ov.add_argument("--preset", default="tiny")
+    ov.add_argument("--points", type=int, default=64)
+    ov.add_argument("--server-threads", type=int, default=1)
+    ov.add_argument("--streams", type=int, default=128)
+    ov.add_argument("--channels", type=int, default=8)
+    ov.add_argument("--in-flight", type=int, default=4, help="requests pipelined on each stream")
+    ov.add_argument("--duration", type=float, default=60.0, help="seconds per phase (over all rounds)")
+    ov.add_argument("--budget-ms", type=int, default=5, help="timeout_ms of the short-budget streams")
+    ov.add_argument("--short-fraction", type=float, default=0.25, help="share of streams with the short budget")
+    ov.add_argument("--rounds", type=int, default=2, help="the two phases alternate this many times")
+    ov.add_argument("--max-queue", type=int, help="the server's --max-queue (default: fp-serve's, 256)")
+    ov.add_argument("--json")
+
     pl = sub.add_parser("pipeline", help="observation pipeline cost per step at 84 and 128")
     pl.add_argument("--task", default="button-press-wall")
     pl.add_argument("--sizes", default="84,128")
@@ -160,6 +174,11 @@ def _main(argv: list[str] | None) -> int:
         from . import serve
         result = serve.throughput(args.preset, args.points, args.server_threads,
                                   [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
+    elif args.cmd == "overload":
+        from . import overload
+        result = overload.run(args.preset, args.points, args.server_threads, args.streams, args.channels,
+                              args.in_flight, args.duration, args.budget_ms, args.short_fraction, args.rounds,
+                              server_args=("--max-queue", str(args.max_queue)) if args.max_queue else ())
     elif args.cmd == "pipeline":
         from . import pipeline
         result = pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)
