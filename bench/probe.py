@@ -22,7 +22,7 @@ from pathlib import Path
 from flowpolicy.policy.config import ConsistencyConfig
 from flowpolicy.sim_worker.tasks import keeps_table
 
-from .results_matrix import METHODS, Run, Settings, collect_argv, eval_argv, shell, train_argv
+from .results_matrix import DEV_TASKS, METHODS, TEST_TASKS, Run, Settings, collect_argv, eval_argv, shell, train_argv
 from .results_stages import (ResultsError, ensure_dataset, machine, per_seed_stats, run_stage, write_json,
                              read_ckpt_header, recorded_crop, sha256, training_history)
 
@@ -222,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--task and --name are required (or --list)")
         if not NAME.match(args.name):
             raise ValueError(f"bad probe name {args.name!r}: use letters, digits, '.', '_' or '-'")
+        if args.task in TEST_TASKS:
+            raise ValueError(f"{args.task} is a test task (bench/results_matrix.py TEST_TASKS): settings are chosen "
+                             f"on development tasks only ({', '.join(DEV_TASKS)})")
         run = Run(args.task, args.method, args.seed)
         s = Settings(episodes=args.episodes, eval_seeds=tuple(parse_seeds(args.val_seeds)))
         lay = ProbeLayout(Path(args.data_work), Path(args.work), Path(args.docs), args.name)

@@ -20,6 +20,21 @@ from flowpolicy.policy.config import ConsistencyConfig
 TASKS = ("door-open", "assembly", "button-press-wall", "drawer-open", "hammer")
 METHODS = ("flowpolicy", "ddim")
 
+# The declared split, by the paper's Metaworld difficulty groups (DP3's grouping). Settings are chosen only on
+# development tasks (their validation layouts, `fp-bench probe`); test tasks run with the declared settings
+# and are never probed, so their table measures how the recipe carries over to tasks nobody tuned on.
+# Every test task's scripted expert succeeded on 5/5 demo layouts before the split was declared.
+DEV_TASKS: dict[str, str] = {
+    "door-open": "easy", "button-press-wall": "easy", "drawer-open": "easy", "hammer": "medium",
+    "assembly": "hard", "pick-place-wall": "very hard",
+}
+TEST_TASKS: dict[str, str] = {
+    "coffee-button": "easy", "dial-turn": "easy", "window-open": "easy",
+    "basketball": "medium", "peg-insert-side": "medium", "sweep-into": "medium",
+    "pick-place": "hard", "push": "hard",
+    "shelf-place": "very hard", "stick-pull": "very hard",
+}
+
 
 # The optimizer settings of the matrix, chosen on held-out action MSE only (the demo episode held out of
 # training, never the evaluation episodes): in 500-step probes on drawer-open (167 warm-up steps), lr 1e-3

@@ -103,8 +103,21 @@ def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     (["--task", "door-open"], "--task and --name are required"),
     (["--task", "door-open", "--name", "../x"], "bad probe name"),
     (["--task", "door-open", "--name", "x", "--val-seeds", "a"], "bad seed list"),
+    (["--task", "shelf-place", "--name", "x"], "shelf-place is a test task"),
 ])
 def test_bad_arguments_are_one_line(tmp_path, argv, message, capsys):
     assert probe.main(argv + ["--docs", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_the_declared_split_is_disjoint_and_covers_every_group():
+    from flowpolicy.bench.results_matrix import DEV_TASKS, TASKS, TEST_TASKS
+    from flowpolicy.sim_worker.tasks import resolve_task
+
+    assert not set(DEV_TASKS) & set(TEST_TASKS) and set(TASKS) <= set(DEV_TASKS)
+    groups = ("easy", "medium", "hard", "very hard")
+    assert len(TEST_TASKS) >= 10 and all(list(TEST_TASKS.values()).count(g) >= 2 for g in groups)
+    assert set(DEV_TASKS.values()) | set(TEST_TASKS.values()) == set(groups)
+    for task in [*DEV_TASKS, *TEST_TASKS]:
+        assert resolve_task(task).kind == "metaworld"
