@@ -96,6 +96,7 @@ class DynamicBatcher:
         name: str = "model",
         on_batch: OnBatch | None = None,
         deliver: Deliver = resolve_futures,
+        inline_max_s: float = 0.0,
     ):
         if max_batch_size < 1:
             raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
@@ -110,6 +111,9 @@ class DynamicBatcher:
         self.name = name
         self.on_batch = on_batch
         self.deliver = deliver
+        self.inline_max_s = inline_max_s  # run_inline only for models whose lone pass takes at most this
+        self._solo_s: float | None = None  # the last batch-of-1 pass, seconds
+        self._inline = False               # a caller runs a pass itself: the worker waits
         self._queue: collections.deque[Ticket] = collections.deque()  # may hold DROPPED tickets
         self._live = 0                   # QUEUED tickets in _queue: what max_queue bounds
         self._cv = threading.Condition()
@@ -154,6 +158,34 @@ class DynamicBatcher:
             ticket.future.add_done_callback(lambda f: f.cancelled() and self.discard(ticket))
         return ticket
 
+    def run_inline(self, payload: Any) -> tuple[Any, BatchInfo] | None:
+        """Compute a lone request on the caller's thread, if the worker is idle with nothing queued
+        and a pass of one is known to take at most `inline_max_s` -> (output, BatchInfo); None
+        otherwise (submit it). Saves the two thread hand-offs a queued request costs; the caller
+        (the event loop) is blocked for that one short pass, as the worker would be busy with it."""
+        solo = self._solo_s
+        if solo is None or solo > self.inline_max_s:
+            return None
+        with self._cv:
+            if self._busy or self._inline or self._live or not self._accepting or self._last_size > 1:
+                return None
+            self._inline = True
+        t0 = time.monotonic()
+        try:
+            (out,) = self.run_batch([payload])
+        except Exception as exc:
+            log.exception("model %s: inline pass failed", self.name)
+            raise InternalError(f"model {self.name}: inference failed ({type(exc).__name__})") from None
+        finally:
+            with self._cv:
+                self._inline = False
+                self._last_done = time.monotonic()
+                self._cv.notify()
+        self._solo_s = compute_s = self._last_done - t0
+        if self.on_batch is not None:
+            self.on_batch(1, compute_s, (0.0,))
+        return out, BatchInfo(0.0, compute_s, 1)
+
     def discard(self, ticket: Ticket) -> bool:
         """Take a waiting ticket out of the queue (its request was cancelled or expired); False if
         the worker already took it."""
@@ -195,8 +227,8 @@ class DynamicBatcher:
         """Block until a batch should go (see module docstring) -> (batch, expired); None when
         stopped and empty."""
         with self._cv:
-            while (first := self._first_live()) is None:
-                if self._stopping:
+            while (first := self._first_live()) is None or self._inline:
+                if self._stopping and first is None:
                     return None
                 self._wake_at = 1
                 self._cv.wait()
@@ -236,19 +268,26 @@ class DynamicBatcher:
             if taken is None:
                 return
             batch, expired = taken
+            stats = None
             try:
                 if expired:
                     self.deliver(expired)
                 if batch:
-                    self._run(batch)
-            except Exception:  # a failing deliver hook must not kill the worker
-                log.exception("model %s: delivering results failed", self.name)
+                    stats = self._run(batch)
             finally:
-                with self._cv:
+                with self._cv:  # idle again before the results go out: their callers may come right back
                     self._busy = False
                     self._last_done = time.monotonic()
+            try:
+                if batch:
+                    self.deliver(batch)
+                if stats is not None and self.on_batch is not None:
+                    self.on_batch(*stats)
+            except Exception:  # a failing hook must not kill the worker
+                log.exception("model %s: delivering results failed", self.name)
 
-    def _run(self, batch: list[Ticket]) -> None:
+    def _run(self, batch: list[Ticket]) -> tuple[int, float, list[float]] | None:
+        """One forward pass: every ticket of `batch` gets its outcome -> on_batch's arguments."""
         n = len(batch)
         t0 = time.monotonic()
         try:
@@ -260,16 +299,12 @@ class DynamicBatcher:
             err = InternalError(f"model {self.name}: inference failed ({type(exc).__name__})")
             for t in batch:
                 t.outcome = err
-            self.deliver(batch)
-            return
+            return None
         compute_s = time.monotonic() - t0
         waits = [t0 - t.enqueued for t in batch]
         self._last_size = n
+        if n == 1:
+            self._solo_s = compute_s
         for t, out, wait in zip(batch, outputs, waits):
             t.outcome = (out, BatchInfo(wait, compute_s, n))
-        self.deliver(batch)
-        if self.on_batch is not None:
-            try:
-                self.on_batch(n, compute_s, waits)
-            except Exception:
-                log.exception("model %s: on_batch hook failed", self.name)
+        return n, compute_s, waits

@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
     p.add_argument("--max-queue", type=_positive_int, default=256,
                    help="queued requests per model before RESOURCE_EXHAUSTED")
+    p.add_argument("--inline-max-ms", type=_non_negative_float, default=0.0,
+                   help="a lone request at an idle model runs on the event loop, without a thread hand-off, "
+                        "when a pass of one takes at most this long (0 = always on the batcher thread)")
     p.add_argument("--grace", type=_non_negative_float, default=10.0, help="seconds to drain on SIGTERM")
     p.add_argument("--tls-cert", help="PEM server certificate (enables TLS)")
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
@@ -203,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         opts = ServeOptions(
             host=args.host, port=args.port, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
             max_request_bytes=args.max_request_bytes,
-            batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue),
+            batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue,
+                                     args.inline_max_ms / 1e3),
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
             auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
             zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),

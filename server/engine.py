@@ -41,6 +41,9 @@ class BatchingOptions:
     max_batch_size: int = 32
     max_delay_s: float = 0.002
     max_queue: int = 256
+    # A lone request at an idle worker runs on the event loop itself when a pass of one takes at most
+    # this (docs/serving.md, "Hot path"); 0 = always through the worker thread.
+    inline_max_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -93,7 +96,8 @@ class Engine:
             name: DynamicBatcher(
                 m.run_batch, max_batch_size=options.max_batch_size, max_delay_s=options.max_delay_s,
                 max_queue=options.max_queue, name=name,
-                on_batch=metrics.batch_hook(name) if metrics else None, deliver=self._deliver)
+                on_batch=metrics.batch_hook(name) if metrics else None, deliver=self._deliver,
+                inline_max_s=options.inline_max_s)
             for name, m in self.models.items()
         }
         if metrics:
@@ -198,8 +202,15 @@ class Engine:
             req_deadline = received + inp.timeout_s
             deadline = req_deadline if deadline is None else min(deadline, req_deadline)
         points, agent_pos = hist.frames()  # the read-only frames themselves; the worker copies them once
+        payload = Payload(points, agent_pos, inp.noise_seed)
+        done = batcher.run_inline(payload)  # idle worker, short pass: no thread hand-off at all
+        if done is not None:
+            actions, info = done
+            return ActResult(
+                request_id=inp.request_id, model=name, version=version, actions=actions, queue_wait_s=0.0,
+                compute_s=info.compute_s, server_s=time.monotonic() - received, batch_size=1, history_reset=reset)
         loop = self._loop or self._bind_loop()
-        ticket = batcher.submit(Payload(points, agent_pos, inp.noise_seed), deadline, loop.create_future())
+        ticket = batcher.submit(payload, deadline, loop.create_future())
         ticket.context = _Request(inp.request_id, name, version, received, reset)
         if deadline is not None:  # answered at its deadline even while the worker is busy
             ticket.timer = loop.call_at(deadline, self._expire, ticket)

@@ -214,7 +214,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             log.exception("stream %d: request %r failed", sid, msg.request_id[:128])
             return self._error(msg.request_id[:128], self._model_label(msg.model), grpc.StatusCode.INTERNAL,
                                "internal server error (logged on the server)")
-        if isinstance(r, ActResult):  # observe-only: answered at once
+        if isinstance(r, ActResult):  # observe-only or computed inline: answered at once
             if self.metrics:
                 self.metrics.observe_request(r.model, TRANSPORT, "OK", r.latency_s)
             return ok_response(r)

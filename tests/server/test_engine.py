@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 
 import numpy as np
 import pytest
@@ -96,3 +97,37 @@ def test_refused_requests_leave_the_history_untouched(tiny_checkpoint):
         run(scenario, gated, max_batch_size=1, max_delay_s=0.0, max_queue=1)
     finally:
         gated.gate.set()
+
+
+def test_a_lone_short_request_runs_inline_with_the_same_result(tiny_checkpoint):
+    """With inline_max_s, a lone request at an idle worker is computed on the event loop itself
+    (once a pass of one is known to be short enough), and gives what the worker thread gives."""
+    rng = np.random.default_rng(3)
+    obs = random_obs(rng)
+    calls: list[str] = []
+    model = load_model(tiny_checkpoint)
+    base_run = model.run_batch
+    model.run_batch = lambda payloads: (calls.append(threading.current_thread().name), base_run(payloads))[1]
+
+    async def scenario(engine):
+        s1, s2 = engine.open_stream(), engine.open_stream()
+        first = await engine.submit(s1, inp("1", obs, seed=7))    # no estimate yet: the worker computes it
+        second = await engine.submit(s2, inp("2", obs, seed=7))   # idle, short: computed right here
+        assert calls[0].startswith("batcher-") and calls[1] == threading.current_thread().name
+        np.testing.assert_array_equal(first.actions, second.actions)
+        assert second.batch_size == 1 and second.queue_wait_s == 0.0 and engine.in_flight == 0
+    run(scenario, model, inline_max_s=1.0)
+
+
+def test_inline_is_off_by_default(tiny_checkpoint):
+    calls: list[str] = []
+    model = load_model(tiny_checkpoint)
+    base_run = model.run_batch
+    model.run_batch = lambda payloads: (calls.append(threading.current_thread().name), base_run(payloads))[1]
+
+    async def scenario(engine):
+        sid = engine.open_stream()
+        for i in range(3):
+            await engine.submit(sid, inp(str(i), random_obs(np.random.default_rng(i))))
+        assert all(name.startswith("batcher-") for name in calls)
+    run(scenario, model)
