@@ -10,6 +10,7 @@ hypothesis).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol
@@ -52,18 +53,22 @@ def encode_tensor(array: np.ndarray) -> pb.Tensor:
 
 
 def decode_tensor(t: pb.Tensor, field: str, expected_shape: tuple[int, ...]) -> np.ndarray:
-    """Tensor -> float32 array of exactly `expected_shape`, finite; InvalidArgument otherwise."""
-    want = "(" + ", ".join(str(d) for d in expected_shape) + ("," if len(expected_shape) == 1 else "") + ")"
+    """Tensor -> float32 array of exactly `expected_shape`, finite; InvalidArgument otherwise.
+
+    Per request on the event loop: the success path does no string formatting and no numpy
+    reduction but the finiteness check (error messages are built only when raised)."""
     if t.dtype != pb.DTYPE_FLOAT32:
         name = pb.DType.Name(t.dtype) if t.dtype in pb.DType.values() else str(t.dtype)
         raise InvalidArgument(f"{field}.dtype", "DTYPE_FLOAT32", name)
-    shape = tuple(int(d) for d in t.shape)
-    if shape != tuple(expected_shape):
-        raise InvalidArgument(f"{field}.shape", want, _fmt_shape(shape))
-    n_bytes = FLOAT32_LE.itemsize * int(np.prod(expected_shape, dtype=np.int64))
-    if len(t.data) != n_bytes:
-        raise InvalidArgument(f"{field}.data", f"{n_bytes} bytes for shape {want} float32", f"{len(t.data)} bytes")
-    a = np.frombuffer(t.data, dtype=FLOAT32_LE).reshape(expected_shape)
+    shape = tuple(t.shape)  # python ints already (repeated int64)
+    if shape != expected_shape:
+        raise InvalidArgument(f"{field}.shape", _fmt_shape(expected_shape), _fmt_shape(shape))
+    data = t.data
+    n_bytes = FLOAT32_LE.itemsize * math.prod(expected_shape)
+    if len(data) != n_bytes:
+        raise InvalidArgument(f"{field}.data", f"{n_bytes} bytes for shape {_fmt_shape(expected_shape)} float32",
+                              f"{len(data)} bytes")
+    a = np.frombuffer(data, dtype=FLOAT32_LE).reshape(expected_shape)
     if not np.isfinite(a).all():
         bad = int(np.count_nonzero(~np.isfinite(a)))
         raise InvalidArgument(f"{field}.data", "finite values", f"{bad} NaN/Inf values")
