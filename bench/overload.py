@@ -6,7 +6,8 @@ pipelined (closed loop: a new request as soon as one is answered, RESOURCE_EXHAU
 backoff). Phase "without_budgets": no timeout_ms. Phase "with_short_budgets": a `short_fraction` of
 the streams send timeout_ms=`budget_ms`. Phases alternate over `rounds`. Per phase: OK answers/s,
 RESOURCE_EXHAUSTED and DEADLINE_EXCEEDED counts, OK latency (client send -> answer), how long after
-its budget a DEADLINE_EXCEEDED came (p99), lost / duplicated / misordered answers, the server's mean
+its budget a DEADLINE_EXCEEDED came (p99; after arrival, from the answer's timings.server_ms, and
+from the client's send), lost / duplicated / misordered answers, the server's mean
 batch size (from its /metrics). Over the run: the server's RSS growth after a warm-up, and health.
 """
 from __future__ import annotations
@@ -88,7 +89,8 @@ class Tally:
 
     def __init__(self):
         self.ok_ms: list[float] = []
-        self.over_budget_ms: list[float] = []  # DEADLINE_EXCEEDED: answer time - send time - budget
+        self.over_budget_ms: list[float] = []  # DEADLINE_EXCEEDED: server's answer time after arrival - budget
+        self.over_budget_client_ms: list[float] = []  # the same from the client: answer - send - budget
         self.exhausted = self.deadline = self.other = 0
         self.lost = self.duplicated = self.misordered = self.stream_errors = 0
 
@@ -137,7 +139,8 @@ async def one_stream(stub, k: int, obs, budget_ms: int, in_flight: int, t_stop: 
                 tally.exhausted += 1
             elif code == DEADLINE:
                 tally.deadline += 1
-                tally.over_budget_ms.append(dt_ms - budget_ms)
+                tally.over_budget_ms.append(resp.timings.server_ms - budget_ms)
+                tally.over_budget_client_ms.append(dt_ms - budget_ms)
             else:
                 tally.other += 1
             window.release()
@@ -165,12 +168,15 @@ async def phase(addr: str, channels: int, streams: int, in_flight: int, duration
 def _summary(t: Tally, seconds: float, batches: tuple[float, float]) -> dict:
     ok = np.asarray(t.ok_ms)
     over = np.asarray(t.over_budget_ms)
+    over_c = np.asarray(t.over_budget_client_ms)
     return {
         "ok_per_s": ok.size / seconds, "ok": int(ok.size), "exhausted": t.exhausted, "deadline_exceeded": t.deadline,
         "other_errors": t.other, "ok_p50_ms": float(np.percentile(ok, 50)) if ok.size else None,
         "ok_p99_ms": float(np.percentile(ok, 99)) if ok.size else None,
         "deadline_answer_p50_ms_over_budget": float(np.percentile(over, 50)) if over.size else None,
         "deadline_answer_p99_ms_over_budget": float(np.percentile(over, 99)) if over.size else None,
+        # from the client's send: adds the time the request waited before the server read it
+        "deadline_answer_p99_ms_over_budget_client": float(np.percentile(over_c, 99)) if over_c.size else None,
         "lost": t.lost, "duplicated": t.duplicated, "misordered": t.misordered, "stream_errors": t.stream_errors,
         "mean_batch": batches[0] / batches[1] if batches[1] else None, "seconds": seconds,
     }

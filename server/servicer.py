@@ -228,7 +228,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         try:
             result = await item.future
         except ServingError as e:
-            return self._error(c.request_id, c.model, e.code, e.message)
+            return self._error(c.request_id, c.model, e.code, e.message, c.received)
         except asyncio.CancelledError:
             raise
         except Exception:
@@ -239,11 +239,17 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
         return ok_response(result)
 
-    def _error(self, rid: str, label: str | None, code: grpc.StatusCode, message: str) -> pb.ActResponse:
+    def _error(self, rid: str, label: str | None, code: grpc.StatusCode, message: str,
+               received: float | None = None) -> pb.ActResponse:
+        """An error answer; for a request that was queued, timings.server_ms says how long after its
+        arrival it was answered (how late a DEADLINE_EXCEEDED came, as the server saw it)."""
         if self.metrics:
             self.metrics.observe_request(label, TRANSPORT, code.name, None)
-        return pb.ActResponse(request_id=rid, status=pb.Status(code=code.value[0], message=message),
+        resp = pb.ActResponse(request_id=rid, status=pb.Status(code=code.value[0], message=message),
                               model=label or "")
+        if received is not None:
+            resp.timings.server_ms = (time.monotonic() - received) * 1e3
+        return resp
 
     def _model_label(self, name: str) -> str | None:
         """The served model a request addresses, if any (never an arbitrary client string)."""

@@ -6,7 +6,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import grpc
 import numpy as np
@@ -90,15 +89,19 @@ def test_request_past_its_deadline_is_not_computed(gated):
         s = Stream(srv.address)
         s.send(act_request("slow", *obs))
         assert gated.entered.wait(10)
-        s.send(act_request("late", *obs, timeout_ms=50))
+        s.send(act_request("late", *obs, timeout_ms=300))
         s.send(act_request("patient", *obs, timeout_ms=60_000))
-        wait_until(lambda: srv.server.engine.batchers["door-open"].depth == 2, what="two queued requests")
-        time.sleep(0.1)  # the 50 ms budget of "late" runs out while it is queued
+        depth = lambda: srv.server.engine.batchers["door-open"].depth
+        wait_until(lambda: depth() == 2, what="two queued requests")
+        # the 300 ms budget of "late" runs out while it is queued: it leaves the queue then,
+        # while the worker is still busy with "slow"
+        wait_until(lambda: depth() == 1, what="the late request to leave the queue")
         gated.gate.set()
         wait_until(lambda: len(s.responses) == 3, what="three responses")
         late = s.responses[1]
         assert late.request_id == "late" and late.status.code == grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
         assert "deadline" in late.status.message
+        assert late.timings.server_ms >= 300  # how long after its arrival it was answered
         assert s.responses[0].status.code == 0 and s.responses[2].status.code == 0
         text = scrape(srv.metrics_port)
         assert metric_value(text, "flowpolicy_requests_total", model="door-open", code="DEADLINE_EXCEEDED") == 1
