@@ -149,6 +149,7 @@ def _check_byte_sizes(path: Path, stored: dict[str, tuple[tuple[int, ...], str]]
                               f"{path.stat().st_size}: corrupt")
 
 
+_FLOATS = {"F64", "F32", "F16", "BF16"}
 _DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1,
                 "BOOL": 1}
 
@@ -227,8 +228,11 @@ def _check_weights(path: Path, config: PolicyConfig, stored: dict[str, tuple[tup
             what = f"missing {prefix}{missing[0]}" if missing else f"unexpected {prefix}{extra[0][:80]}"
             raise CheckpointError(f"{path}: weights do not match the config ({what})")
         for k, (shape, dtype) in want.items():
-            if have[k] != (shape, dtype):
-                got_shape, got_dtype = have[k]
+            got_shape, got_dtype = have[k]
+            # floating weights may be stored at a lower precision (shipped checkpoints hold float16): what
+            # must match is the shape, and that a float stays a float
+            same_kind = got_dtype == dtype or (dtype in _FLOATS and got_dtype in _FLOATS)
+            if got_shape != shape or not same_kind:
                 raise CheckpointError(
                     f"{path}: weights do not match the config ({prefix}{k}: the header's config needs "
                     f"{dtype} {list(shape)}, the file holds {got_dtype} {list(got_shape)[:8]})")
