@@ -1,6 +1,7 @@
 """Dynamic batcher: requests from every stream for one model -> stacked forward passes.
 
-One batcher per model, one dedicated worker thread (inference never runs on the event loop).
+One batcher per model, one dedicated worker thread (inference runs on the event loop only through
+`run_inline`, for a lone short request when the engine enables it).
 `submit(payload, deadline, future)` queues a `Ticket`; when its batch has run, the worker sets the
 ticket's `outcome` and hands the whole batch to `deliver` in one call. The default `deliver` resolves
 each ticket's `concurrent.futures.Future` on the worker thread; the engine passes one that makes a
