@@ -167,9 +167,9 @@ class Engine:
                 deadline: float | None = None) -> Ticket | ActResult:
         """The synchronous half of a request: history, admission, queueing (on the event loop).
 
-        -> an ActResult at once (observe-only), or the queued Ticket, whose `future` (an asyncio
-        future) resolves to an ActResult or raises a ServingError; a transport that stops waiting for
-        it calls `abandon(ticket)`. Raises ServingError for a request refused before it is queued.
+        -> an ActResult at once (observe-only, or computed inline), or the queued Ticket, whose
+        `future` (an asyncio future) resolves to an ActResult or raises a ServingError; a transport
+        that stops waiting for it calls `abandon(ticket)`. Raises ServingError for a request refused before it is queued.
         received: time.monotonic() when the transport got the message (default: now); the request's
         timeout_s counts from it. deadline: an extra monotonic deadline (e.g. the stream's own).
         """

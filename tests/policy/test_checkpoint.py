@@ -125,8 +125,9 @@ def test_lying_headers_cost_fp_serve_no_more_than_a_normal_start(tmp_path):
     import subprocess
     import sys
     good = save_checkpoint(tmp_path / "good.pt", make_tiny_policy(), task="t")
-    probe = ("import resource, sys; from flowpolicy.server.cli import main; rc = main(sys.argv[1:]); "
-             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    # VmHWM: this process's own peak RSS (ru_maxrss would also count the forking parent's pages)
+    probe = ("import sys; from flowpolicy.server.cli import main; rc = main(sys.argv[1:]); "
+             "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM:')][0]); sys.exit(rc)")
     for lie in ("n_points", "down_dims"):
         (section, key), value, reason = LIES[lie]
         header = _header(good)
@@ -138,7 +139,7 @@ def test_lying_headers_cost_fp_serve_no_more_than_a_normal_start(tmp_path):
         assert r.returncode == 2, r.stderr
         errors = [line for line in r.stderr.splitlines() if line.startswith("fp-serve: error:")]
         assert len(errors) == 1 and reason in errors[0] and "Traceback" not in r.stderr
-        peak_kib = int(r.stdout.split()[-1])  # Linux: ru_maxrss in KiB
+        peak_kib = int(r.stdout.split()[-1])  # kB
         assert peak_kib < 1024 * 1024, f"{lie}: peak RSS {peak_kib / 1024:.0f} MiB"
 
 
