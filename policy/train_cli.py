@@ -7,6 +7,7 @@ import sys
 
 import torch
 
+from .allocator import retain_freed_memory
 from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .sampler import window_indices
@@ -86,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    retain_freed_memory()   # the process is ours: reuse freed activations instead of faulting them in again
     try:
         if args.threads:
             torch.set_num_threads(args.threads)
