@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         if n_points > n_data_points:
             raise ValueError(f"--n-points {n_points} exceeds the dataset's {n_data_points} points per cloud")
         recipe = RECIPES[args.preset]
-        batch_size = args.batch_size or recipe.batch_size
+        batch_size = args.batch_size if args.batch_size is not None else recipe.batch_size
         lr = args.lr if args.lr is not None else recipe.lr
         warmup = args.warmup if args.warmup is not None else recipe.warmup
         delta_t = args.delta_t if args.delta_t is not None else recipe.delta_t
@@ -105,12 +105,13 @@ def main(argv: list[str] | None = None) -> int:
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
                              pair_limit=args.pair_limit)
-        epochs = args.epochs or (None if args.steps else recipe.epochs)
-        steps = args.steps or recipe.steps
-        if epochs:
+        given = args.steps is not None or args.epochs is not None
+        epochs = args.epochs if given else recipe.epochs
+        steps = args.steps if given else recipe.steps
+        if epochs is not None:
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)
             n_windows = len(window_indices(data.episode_ends, config.spec, train_eps))
-            steps = epochs * max(1, n_windows // min(batch_size, n_windows))
+            steps = epochs * max(1, n_windows // max(1, min(batch_size, n_windows)))
         tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(warmup, steps),
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
                          val_episodes=args.val_episodes, device=resolve_device(args.device))

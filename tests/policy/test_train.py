@@ -44,6 +44,9 @@ def test_fp_train_bad_inputs(toy, tmp_path, capsys):
     assert "exceeds" in capsys.readouterr().err
     assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), "--delta-t", "1.5"]) == 2
     assert "delta_t must be in (0, 1)" in capsys.readouterr().err
+    for flag in ("--steps", "--epochs", "--batch-size"):     # 0 is refused, not replaced by the preset's default
+        assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "m.pt"), flag, "0"]) == 2
+        assert "must be positive" in capsys.readouterr().err
     assert not (tmp_path / "m.pt").exists()
 
 
