@@ -13,22 +13,18 @@ batch size (from its /metrics). Over the run: the server's RSS growth after a wa
 from __future__ import annotations
 
 import asyncio
-import json
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
 import urllib.request
-from contextlib import contextmanager
 from pathlib import Path
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from flowpolicy.server.bench import make_checkpoint, observation
+from flowpolicy.server.bench import make_checkpoint, observation, process
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
@@ -37,31 +33,13 @@ DEADLINE = grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
 EXHAUSTED = grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
 
 
-@contextmanager
 def fp_serve(ckpt: Path, tmp: Path, threads: int, extra: list[str], timeout: float = 120.0):
-    """fp-serve with defaults (max-queue 256, max-batch 32, max-delay 2 ms) -> (ready JSON, pid)."""
+    """fp-serve with defaults (max-queue 256, max-batch 32, max-delay 2 ms) -> its ready JSON plus "pid"."""
     ready = tmp / "overload-ready.json"
     cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0",
            "--metrics-port", "0", "--threads", str(threads), "--ready-file", str(ready), "--log-level", "WARNING",
            *extra]
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    try:
-        deadline = time.monotonic() + timeout
-        while not ready.exists():  # the server writes it once it serves
-            if p.poll() is not None:
-                raise RuntimeError(f"fp-serve exited {p.returncode}: {p.stderr.read().strip()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"fp-serve not ready after {timeout}s")
-            time.sleep(0.05)
-        yield json.loads(ready.read_text()), p.pid
-    finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+    return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)}, timeout=timeout)
 
 
 def rss_mb(pid: int) -> float:
@@ -207,7 +185,8 @@ def run(preset: str = "tiny", n_points: int = 64, threads: int = 1, streams: int
     with tempfile.TemporaryDirectory(prefix="fp-bench-overload-") as tmp:
         tmp = Path(tmp)
         ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
-        with fp_serve(ckpt, tmp, threads, list(server_args)) as (info, pid):
+        with fp_serve(ckpt, tmp, threads, list(server_args)) as info:
+            pid = info["pid"]
             addr, mport = f"127.0.0.1:{info['port']}", info["metrics_port"]
             asyncio.run(phase(addr, channels, streams, in_flight, warm_s, obs, plans["without_budgets"]))
             rss0 = rss_mb(pid)

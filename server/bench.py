@@ -85,7 +85,7 @@ class InProcess:
 
 @contextmanager
 def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float = 120.0):
-    """A server child process; yields its ready-file JSON; SIGTERM and wait on exit."""
+    """A server child process; yields its ready-file JSON plus the child's "pid"; SIGTERM and wait on exit."""
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, **(env or {})})
     try:
@@ -96,7 +96,7 @@ def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{cmd[2]} not ready after {timeout}s")
             time.sleep(0.05)
-        yield json.loads(ready.read_text())
+        yield {**json.loads(ready.read_text()), "pid": p.pid}
     finally:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
