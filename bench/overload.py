@@ -24,7 +24,8 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from flowpolicy.server.bench import make_checkpoint, observation, process
+from flowpolicy.policy.random_checkpoint import make_random_checkpoint
+from flowpolicy.server.bench import observation, process
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
@@ -184,7 +185,7 @@ def run(preset: str = "tiny", n_points: int = 64, threads: int = 1, streams: int
              "with_short_budgets": [budget_ms if k in short else 0 for k in range(streams)]}
     with tempfile.TemporaryDirectory(prefix="fp-bench-overload-") as tmp:
         tmp = Path(tmp)
-        ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
+        ckpt = make_random_checkpoint(tmp / "bench.pt", preset, n_points)
         with fp_serve(ckpt, tmp, threads, list(server_args)) as info:
             pid = info["pid"]
             addr, mport = f"127.0.0.1:{info['port']}", info["metrics_port"]

@@ -10,6 +10,7 @@ import torch
 
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxPolicy
+from flowpolicy.policy.random_checkpoint import make_random_checkpoint
 from flowpolicy.server import bench as server_bench
 from flowpolicy.server.models import Payload, ServedModel
 
@@ -69,7 +70,7 @@ def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, str
     with torch_threads(threads):
         r = server_bench.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
         with tempfile.TemporaryDirectory() as tmp:
-            model = ServedModel.load(server_bench.make_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
+            model = ServedModel.load(make_random_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
                                      device="cpu", max_batch_size=max(streams))
         bare = {}
         for on in r["throughput"]["batching_on"]:

@@ -27,6 +27,7 @@ import numpy as np
 
 from flowpolicy.client import AsyncPolicyClient, PolicyClient
 from flowpolicy.client.protocol import build_request
+from flowpolicy.policy.random_checkpoint import make_random_checkpoint
 from flowpolicy.server import pingpong
 from flowpolicy.server.models import BACKENDS
 from flowpolicy.v1 import policy_pb2 as pb
@@ -36,17 +37,6 @@ def summarize(seconds: list[float]) -> dict:
     ms = np.asarray(seconds) * 1e3
     return {"n": int(ms.size), "p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90)),
             "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
-
-
-def make_checkpoint(path: Path, preset: str, n_points: int, state_dim: int = 9, action_dim: int = 4) -> Path:
-    """A random-weight checkpoint of a preset (timing only: the weights do not matter)."""
-    import torch
-    from flowpolicy.policy.checkpoint import save_checkpoint
-    from flowpolicy.policy.config import make_config
-    from flowpolicy.policy.policy import Policy
-    torch.manual_seed(0)
-    policy = Policy(make_config(preset, n_points=n_points, state_dim=state_dim, action_dim=action_dim)).eval()
-    return save_checkpoint(path, policy, task="bench", provenance={"note": f"random weights, {preset} (benchmark)"})
 
 
 def observation(rng: np.random.Generator, n_points: int, state_dim: int = 9):
@@ -189,7 +179,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
     other processes on a shared machine hits every variant alike (medians over rounds)."""
     with tempfile.TemporaryDirectory(prefix="fp-bench-serving-") as tmp, ExitStack() as stack:
         tmp = Path(tmp)
-        ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
+        ckpt = make_random_checkpoint(tmp / "bench.pt", preset, n_points)
         rng = np.random.default_rng(0)
         obs = [observation(rng, n_points) for _ in range(64)]
         req, resp = floor_messages(obs[0])

@@ -26,9 +26,10 @@ import numpy as np
 
 from flowpolicy.client import PolicyClient
 from flowpolicy.client.zenoh_client import ZenohPolicyClient
-from flowpolicy.client.zenoh_keys import zenoh_config
+from flowpolicy.v1.zenoh_keys import zenoh_config
 from flowpolicy.server import pingpong
-from flowpolicy.server.bench import floor_messages, make_checkpoint, observation, process, summarize
+from flowpolicy.policy.random_checkpoint import make_random_checkpoint
+from flowpolicy.server.bench import floor_messages, observation, process, summarize
 
 PINGPONG_KEY = "flowpolicy-bench/pingpong"
 
@@ -84,7 +85,7 @@ def act_latency(session, obs, n: int) -> list[float]:
 def run(preset: str, n_points: int, threads: int, n_latency: int, rounds: int = 3) -> dict:
     with tempfile.TemporaryDirectory(prefix="fp-bench-transports-") as tmp, ExitStack() as stack:
         tmp = Path(tmp)
-        ckpt = make_checkpoint(tmp / "bench.pt", preset, n_points)
+        ckpt = make_random_checkpoint(tmp / "bench.pt", preset, n_points)
         rng = np.random.default_rng(0)
         obs = [observation(rng, n_points) for _ in range(64)]
         req, resp = floor_messages(obs[0])
