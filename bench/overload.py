@@ -25,7 +25,7 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.server.bench import observation, process
+from flowpolicy.bench.serving import observation, process
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc

@@ -1,4 +1,4 @@
-"""fp-bench serve and throughput: the serving figures, from flowpolicy.server.bench (servers in their own
+"""fp-bench serve and throughput: the serving figures, from flowpolicy.bench.serving (servers in their own
 processes), plus the in-process batched forward pass they are compared with."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxPolicy
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.server import bench as server_bench
+from flowpolicy.bench import serving as server_bench
 from flowpolicy.server.models import Payload, ServedModel
 
 from .nfe import example_inputs, make_policies

@@ -4,7 +4,7 @@ The server answers every message on a stream with a fixed reply of `--reply-byte
 clients send messages of the size of a serialized ActRequest. Comparing this with Act over the
 same loopback isolates what the policy server adds (codec, history, batcher, thread hops).
 
-    python -m flowpolicy.server.pingpong --reply-bytes 200 --ready-file /tmp/pp.json
+    python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/pp.json
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ async def aio_round_trips(target: str, payload: bytes, n: int) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flowpolicy.server.pingpong", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m flowpolicy.bench.pingpong", description=__doc__.split("\n\n")[0])
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=0)
     p.add_argument("--reply-bytes", type=int, required=True)

@@ -2,7 +2,7 @@
 throughput at 1, 8 and 32 concurrent streams with batching on and off. One run, with every
 server in its own process (the client runs in this one).
 
-    python -m flowpolicy.server.bench --preset cpu-small --n-points 512 --json serving.json
+    python -m flowpolicy.bench.serving --preset cpu-small --n-points 512 --json serving.json
 
 Batching off = --max-batch-size 1; on = --max-batch-size 32 --max-delay-ms 2. The servers get
 OMP_NUM_THREADS=--torch-threads and the in-process call torch.set_num_threads(--torch-threads),
@@ -28,7 +28,7 @@ import numpy as np
 from flowpolicy.client import AsyncPolicyClient, PolicyClient
 from flowpolicy.client.protocol import build_request
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.server import pingpong
+from flowpolicy.bench import pingpong
 from flowpolicy.server.models import BACKENDS
 from flowpolicy.v1 import policy_pb2 as pb
 
@@ -184,7 +184,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         obs = [observation(rng, n_points) for _ in range(64)]
         req, resp = floor_messages(obs[0])
         payload = req.SerializeToString()
-        pp = stack.enter_context(process([sys.executable, "-m", "flowpolicy.server.pingpong", "--reply-bytes",
+        pp = stack.enter_context(process([sys.executable, "-m", "flowpolicy.bench.pingpong", "--reply-bytes",
                                           str(resp.ByteSize()), "--ready-file", str(tmp / "pp.json")], tmp / "pp.json"))
         modes = {"batching_on": (32, 2.0), "batching_off": (1, 0.0)}
         addrs = {m: f"127.0.0.1:{stack.enter_context(fp_serve(ckpt, tmp / f'{m}.json', threads, b, d, backend))['port']}"
@@ -245,7 +245,7 @@ def print_report(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flowpolicy.server.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m flowpolicy.bench.serving", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="cpu-small", help="tiny | cpu-small | cpu-base | paper (random weights)")
     p.add_argument("--n-points", type=int, default=512)
     p.add_argument("--torch-threads", type=int, default=1)

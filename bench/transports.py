@@ -2,7 +2,7 @@
 same engine, the clients in this process, plus each transport's bare floor (a ping-pong server in
 its own process answering a fixed reply of the ActResponse's size).
 
-    python -m flowpolicy.server.zenoh_bench --preset cpu-small --n-points 512 --json transports.json
+    python -m flowpolicy.bench.transports --preset cpu-small --n-points 512 --json transports.json
 
 Rounds interleave the four measurements, so load from other processes on a shared machine hits
 each alike; each figure pools the rounds' samples.
@@ -27,9 +27,9 @@ import numpy as np
 from flowpolicy.client import PolicyClient
 from flowpolicy.client.zenoh_client import ZenohPolicyClient
 from flowpolicy.v1.zenoh_keys import zenoh_config
-from flowpolicy.server import pingpong
+from flowpolicy.bench import pingpong
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.server.bench import floor_messages, observation, process, summarize
+from flowpolicy.bench.serving import floor_messages, observation, process, summarize
 
 PINGPONG_KEY = "flowpolicy-bench/pingpong"
 
@@ -97,10 +97,10 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, rounds: int = 
                   "--zenoh-listen", z_endpoint, "--ready-file", str(tmp / "serve.json"), "--log-level", "WARNING"],
             tmp / "serve.json", env={"OMP_NUM_THREADS": str(threads)}))
         grpc_pp = stack.enter_context(process(
-            py + ["flowpolicy.server.pingpong", "--reply-bytes", str(resp.ByteSize()), "--ready-file",
+            py + ["flowpolicy.bench.pingpong", "--reply-bytes", str(resp.ByteSize()), "--ready-file",
                   str(tmp / "pp.json")], tmp / "pp.json"))
         stack.enter_context(process(
-            py + ["flowpolicy.server.zenoh_bench", "--pingpong-server", pp_endpoint, "--reply-bytes",
+            py + ["flowpolicy.bench.transports", "--pingpong-server", pp_endpoint, "--reply-bytes",
                   str(resp.ByteSize()), "--ready-file", str(tmp / "zpp.json")], tmp / "zpp.json"))
         grpc_client = stack.enter_context(PolicyClient(f"127.0.0.1:{served['port']}", timeout_s=30))
         zenoh_client = stack.enter_context(ZenohPolicyClient(z_endpoint, timeout_s=30))
@@ -138,7 +138,7 @@ def print_report(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flowpolicy.server.zenoh_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m flowpolicy.bench.transports", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="cpu-small", help="tiny | cpu-small | cpu-base | paper (random weights)")
     p.add_argument("--n-points", type=int, default=512)
     p.add_argument("--torch-threads", type=int, default=1)
