@@ -9,14 +9,16 @@
 from flowpolicy.client.aio import AsyncPolicyClient, AsyncPolicySession
 from flowpolicy.client.chunks import ActionChunkQueue
 from flowpolicy.client.errors import PolicyError, ServerUnavailable
-from flowpolicy.client.info import ModelInfo
 from flowpolicy.client.protocol import Timings
 from flowpolicy.client.sync import PolicyClient, PolicySession
+from flowpolicy.v1.spec import ModelSpec
+
+ModelInfo = ModelSpec  # the wire message's name for the same type
 
 ZENOH_SCHEME = "zenoh/"
 
 __all__ = [
-    "ActionChunkQueue", "AsyncPolicyClient", "AsyncPolicySession", "ModelInfo", "PolicyClient", "PolicyError",
+    "ActionChunkQueue", "AsyncPolicyClient", "AsyncPolicySession", "ModelInfo", "ModelSpec", "PolicyClient", "PolicyError",
     "PolicySession", "ServerUnavailable", "Timings", "ZenohPolicyClient", "connect",
 ]
 

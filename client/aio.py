@@ -15,8 +15,9 @@ import grpc
 import numpy as np
 
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, from_rpc_error
-from flowpolicy.client.info import ModelInfo
+from flowpolicy.v1.spec import ModelSpec
 from flowpolicy.client.protocol import (
+    model_spec,
     CHANNEL_OPTIONS, RETRY_CODES, Credentials, RequestIds, Timings, backoff_s, build_request,
     parse_response, read_pem)
 from flowpolicy.v1 import policy_pb2 as pb
@@ -54,15 +55,15 @@ class AsyncPolicyClient:
                 await asyncio.sleep(pause)
                 attempt += 1
 
-    async def models(self) -> list[ModelInfo]:
+    async def models(self) -> list[ModelSpec]:
         resp = await self._unary(self._stub.ListModels, pb.ListModelsRequest())
-        return [ModelInfo.from_proto(m) for m in resp.models]
+        return [model_spec(m) for m in resp.models]
 
     async def list_models(self) -> list[str]:
         return [m.name for m in await self.models()]
 
-    async def model_info(self, name: str | None = None) -> ModelInfo:
-        return ModelInfo.from_proto(await self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(model=name or "")))
+    async def model_info(self, name: str | None = None) -> ModelSpec:
+        return model_spec(await self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(model=name or "")))
 
     def session(self, model: str | None = None) -> "AsyncPolicySession":
         return AsyncPolicySession(self, model)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 import time
 import uuid
@@ -12,6 +13,7 @@ import numpy as np
 
 from flowpolicy.client.errors import PolicyError, code_name
 from flowpolicy.v1 import policy_pb2 as pb
+from flowpolicy.v1.spec import ModelSpec
 
 FLOAT32_LE = np.dtype("<f4")
 # Retry a request on a new stream for these in-stream codes: both are refused before the server
@@ -113,6 +115,19 @@ def parse_response(resp: pb.ActResponse, rid: str, sent_at: float) -> tuple[np.n
     timings = Timings(t.queue_wait_ms, t.compute_ms, t.server_ms, t.batch_size,
                       (time.monotonic() - sent_at) * 1e3)
     return decode(resp.actions), timings
+
+
+def model_spec(m: pb.ModelInfo) -> ModelSpec:
+    """ModelInfo -> ModelSpec (obs_meta that is not a JSON object reads as {})."""
+    try:
+        meta = json.loads(m.obs_meta_json) if m.obs_meta_json else {}
+    except json.JSONDecodeError:
+        meta = {}
+    return ModelSpec(name=m.name, n_points=m.n_points, state_dim=m.state_dim, action_dim=m.action_dim,
+                     n_obs_steps=m.n_obs_steps, n_action_steps=m.n_action_steps, executed_steps=m.executed_steps,
+                     horizon=m.horizon, method=m.method, version=m.version, device=m.device, task=m.task,
+                     obs_meta=meta if isinstance(meta, dict) else {}, max_batch_size=m.max_batch_size,
+                     max_request_bytes=m.max_request_bytes)
 
 
 def backoff_s(attempt: int, base: float, cap: float) -> float:

@@ -23,8 +23,9 @@ import grpc
 import numpy as np
 
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, from_rpc_error
-from flowpolicy.client.info import ModelInfo
+from flowpolicy.v1.spec import ModelSpec
 from flowpolicy.client.protocol import (
+    model_spec,
     CHANNEL_OPTIONS, RETRY_CODES, BlockingSessionCalls, Credentials, RequestIds, Timings, backoff_s, build_request,
     parse_response, read_pem)
 from flowpolicy.v1 import policy_pb2 as pb
@@ -64,14 +65,14 @@ class PolicyClient:
                 time.sleep(pause)
                 attempt += 1
 
-    def models(self) -> list[ModelInfo]:
-        return [ModelInfo.from_proto(m) for m in self._unary(self._stub.ListModels, pb.ListModelsRequest()).models]
+    def models(self) -> list[ModelSpec]:
+        return [model_spec(m) for m in self._unary(self._stub.ListModels, pb.ListModelsRequest()).models]
 
     def list_models(self) -> list[str]:
         return [m.name for m in self.models()]
 
-    def model_info(self, name: str | None = None) -> ModelInfo:
-        return ModelInfo.from_proto(self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(model=name or "")))
+    def model_info(self, name: str | None = None) -> ModelSpec:
+        return model_spec(self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(model=name or "")))
 
     def session(self, model: str | None = None) -> "PolicySession":
         return PolicySession(self, model)

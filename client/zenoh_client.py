@@ -6,7 +6,7 @@
         actions = s.act(points, agent_pos)                 # (executed_steps, Da) float32
         s.reset(); s.close()
 
-Key expressions and payloads: flowpolicy.client.zenoh_keys. A session id replaces the gRPC stream:
+Key expressions and payloads: flowpolicy.v1.zenoh_keys. A session id replaces the gRPC stream:
 the server keeps one observation history per id and frees it on close, or after a while without
 requests. The client waits (within its timeout) for the server's queryables to appear, so it may
 start before the server and finds a restarted one by itself.
@@ -25,10 +25,11 @@ import zenoh
 from google.protobuf.message import DecodeError
 
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, code_name
-from flowpolicy.client.info import ModelInfo
+from flowpolicy.v1.spec import ModelSpec
 from flowpolicy.client.protocol import (
+    model_spec,
     RETRY_CODES, BlockingSessionCalls, RequestIds, Timings, backoff_s, build_request, parse_response)
-from flowpolicy.client.zenoh_keys import (
+from flowpolicy.v1.zenoh_keys import (
     CLOSE_PARAM, SCHEME, SESSION_PARAM, act_key, encoding, info_key, parse_target, zenoh_config, zenoh_error_line)
 from flowpolicy.v1 import policy_pb2 as pb
 
@@ -96,10 +97,10 @@ class ZenohPolicyClient:
 
     def _served_names(self) -> list[str]:
         replies = self.query(info_key("*"), timeout_s=0.5, first_only=False)
-        return sorted({ModelInfo.from_proto(_parse(r, pb.ModelInfo)).name for r in replies if r.ok is not None})
+        return sorted({model_spec(_parse(r, pb.ModelInfo)).name for r in replies if r.ok is not None})
 
     # ---- models --------------------------------------------------------------------------------
-    def models(self) -> list[ModelInfo]:
+    def models(self) -> list[ModelSpec]:
         deadline = time.monotonic() + self.timeout_s
         attempt = 0
         # A wildcard has no matching status: poll while the routes are not there yet.
@@ -110,13 +111,13 @@ class ZenohPolicyClient:
                 raise ServerUnavailable(f"no policy server answers {info_key('*')} on {self.target}")
             time.sleep(pause)
             attempt += 1
-        found = {m.name: m for m in (ModelInfo.from_proto(_parse(r, pb.ModelInfo)) for r in replies)}
+        found = {m.name: m for m in (model_spec(_parse(r, pb.ModelInfo)) for r in replies)}
         return [found[n] for n in sorted(found)]
 
     def list_models(self) -> list[str]:
         return [m.name for m in self.models()]
 
-    def model_info(self, name: str | None = None) -> ModelInfo:
+    def model_info(self, name: str | None = None) -> ModelSpec:
         if not name:
             models = self.models()
             if len(models) != 1:
@@ -128,7 +129,7 @@ class ZenohPolicyClient:
         replies = self.query(info_key(name), timeout_s=max(0.05, deadline - time.monotonic()))
         if not replies:
             raise ServerUnavailable(f"no policy server answered {info_key(name)} on {self.target}")
-        return ModelInfo.from_proto(_parse(replies[0], pb.ModelInfo))
+        return model_spec(_parse(replies[0], pb.ModelInfo))
 
     def session(self, model: str | None = None) -> "ZenohPolicySession":
         return ZenohPolicySession(self, model or self.model_info().name)

@@ -29,10 +29,11 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from flowpolicy.server.auth import BearerTokenInterceptor
+from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions, Engine
 from flowpolicy.server.metrics import ServerMetrics
 from flowpolicy.server.models import ServedModel
-from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES, PolicyServicer, add_to_server, transport_limit
+from flowpolicy.server.servicer import PolicyServicer, add_to_server, transport_limit
 from flowpolicy.v1 import policy_pb2 as pb
 
 log = logging.getLogger(__name__)

@@ -21,9 +21,9 @@ from pathlib import Path
 
 from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions, is_loopback
 from flowpolicy.server.auth import TokenFileError, read_tokens
+from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions
 from flowpolicy.server.models import BACKENDS
-from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES
 
 log = logging.getLogger("fp-serve")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),
             zenoh_config=args.zenoh_config)
         if zenoh:
-            from flowpolicy.client.zenoh_keys import zenoh_config
+            from flowpolicy.v1.zenoh_keys import zenoh_config
             try:  # bad endpoints or config file: one line, before the (slow) model loading
                 zenoh_config(listen=opts.zenoh_listen, connect=opts.zenoh_connect, config_file=opts.zenoh_config)
             except ValueError as e:

@@ -1,4 +1,7 @@
-"""Protobuf <-> numpy for the flowpolicy.v1 wire contract, with strict validation.
+"""Protobuf <-> the engine's own types for the flowpolicy.v1 wire contract, with strict validation.
+
+The only module of the server that maps wire messages: ActRequest -> ActInput, ActResult or an error
+-> ActResponse, ModelSpec -> ModelInfo. Both transports (gRPC, zenoh) call it.
 
 Arrays arrive as `Tensor{shape, dtype, data}`; `decode_tensor` views the raw bytes with
 `numpy.frombuffer` (no copy beyond the bytes object protobuf hands out) after checking dtype,
@@ -10,40 +13,23 @@ hypothesis).
 
 from __future__ import annotations
 
+import json
 import math
+import time
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-from flowpolicy.server.errors import InvalidArgument, NotFound, clip
+from flowpolicy.server.errors import InvalidArgument
+from flowpolicy.server.requests import ActInput, ActResult, ObsSpec, resolve_model
 from flowpolicy.v1 import policy_pb2 as pb
+from flowpolicy.v1.spec import ModelSpec
 
 FLOAT32_LE = np.dtype("<f4")
 MAX_REQUEST_ID_CHARS = 128
 MAX_TIMEOUT_MS = 3_600_000  # one hour: anything larger is almost certainly a unit mistake
-
-
-class ObsSpec(Protocol):
-    """What decoding needs from a model's spec (flowpolicy.policy.config.PolicySpec has both)."""
-
-    n_points: int
-    state_dim: int
-
-
-@dataclass(frozen=True)
-class ActInput:
-    """One validated Act request: points (N, 3) and agent_pos (Ds,) float32, read-only views."""
-
-    request_id: str
-    model: str
-    points: np.ndarray
-    agent_pos: np.ndarray
-    reset: bool
-    timeout_s: float | None
-    noise_seed: int | None
-    observe_only: bool = False
+DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024  # the Python client's send limit
+INTERNAL_MESSAGE = "internal server error (logged on the server)"
 
 
 def encode_tensor(array: np.ndarray) -> pb.Tensor:
@@ -75,17 +61,6 @@ def decode_tensor(t: pb.Tensor, field: str, expected_shape: tuple[int, ...]) -> 
     return a
 
 
-def resolve_model(name: str, specs: Mapping[str, ObsSpec]) -> str:
-    """The served model a request addresses: its name, or the only model when name is empty."""
-    if name:
-        if name not in specs:
-            raise NotFound(f"model: no model named {clip(name)!r}; served: {', '.join(sorted(specs))}")
-        return name
-    if len(specs) == 1:
-        return next(iter(specs))
-    raise InvalidArgument("model", f"one of {', '.join(sorted(specs))} (several models are served)", "empty")
-
-
 def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActInput:
     """ActRequest -> ActInput validated against the addressed model's spec."""
     if not msg.request_id:
@@ -115,6 +90,43 @@ def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActI
         noise_seed=int(msg.noise_seed) if msg.HasField("noise_seed") else None,
         observe_only=bool(msg.observe_only),
     )
+
+
+# The canonical status codes (google.rpc.Code, the numbers gRPC uses) that the server answers with.
+STATUS_CODES = {"OK": 0, "CANCELLED": 1, "INVALID_ARGUMENT": 3, "DEADLINE_EXCEEDED": 4, "NOT_FOUND": 5,
+                "RESOURCE_EXHAUSTED": 8, "INTERNAL": 13, "UNAVAILABLE": 14, "UNAUTHENTICATED": 16}
+
+
+def status(code: str, message: str = "") -> pb.Status:
+    """A Status message for a status name ("INVALID_ARGUMENT")."""
+    return pb.Status(code=STATUS_CODES[code], message=message)
+
+
+def ok_response(r: ActResult) -> pb.ActResponse:
+    return pb.ActResponse(
+        request_id=r.request_id, status=pb.Status(code=0), actions=encode_tensor(r.actions),
+        model=r.model, model_version=r.version, history_reset=r.history_reset,
+        timings=pb.Timings(queue_wait_ms=r.queue_wait_s * 1e3, compute_ms=r.compute_s * 1e3,
+                           server_ms=r.server_s * 1e3, batch_size=r.batch_size))
+
+
+def error_response(request_id: str, model: str | None, code: str, message: str,
+                   received: float | None = None) -> pb.ActResponse:
+    """An error answer; for a request that was queued (`received`: its time.monotonic() of arrival),
+    timings.server_ms says how long after its arrival it was answered."""
+    resp = pb.ActResponse(request_id=request_id, status=status(code, message), model=model or "")
+    if received is not None:
+        resp.timings.server_ms = (time.monotonic() - received) * 1e3
+    return resp
+
+
+def model_info(s: ModelSpec) -> pb.ModelInfo:
+    return pb.ModelInfo(
+        name=s.name, n_points=s.n_points, state_dim=s.state_dim, action_dim=s.action_dim,
+        n_obs_steps=s.n_obs_steps, n_action_steps=s.n_action_steps, executed_steps=s.executed_steps,
+        horizon=s.horizon, method=s.method, version=s.version, device=s.device, task=s.task,
+        obs_meta_json=json.dumps(s.obs_meta, sort_keys=True), max_batch_size=s.max_batch_size,
+        max_request_bytes=s.max_request_bytes)
 
 
 def _fmt_shape(shape: tuple[int, ...]) -> str:

@@ -2,11 +2,11 @@
 
 A transport (the gRPC servicer, a zenoh bridge) does, per stream:
     sid = engine.open_stream()
-    result = await engine.submit(sid, decode_act_request(msg, engine.obs_specs), received=t)
+    result = await engine.submit(sid, codec.decode_act_request(msg, engine.obs_specs), received=t)
     ...
     engine.close_stream(sid)        # always, however the stream ended: frees its histories
-`submit` raises a `ServingError` (typed gRPC code + one line) for a failed request and never
-anything else for a request's fault. A pipelining transport calls the synchronous `enqueue`
+`submit` takes and returns the engine's own types (server/requests.py) and raises a `ServingError`
+(a status name + one line) for a failed request and never anything else for a request's fault. A pipelining transport calls the synchronous `enqueue`
 instead and awaits the returned ticket's future later (`abandon(ticket)` if it stops waiting).
 All calls happen on the event loop thread; the forward passes run on each model's batcher thread,
 which hands each finished batch back to the loop in one `call_soon_threadsafe`, where the batch's
@@ -30,10 +30,11 @@ import numpy as np
 
 from flowpolicy.policy.history import ObservationHistory
 from flowpolicy.server.batcher import DynamicBatcher, Ticket
-from flowpolicy.server.codec import ActInput, resolve_model
 from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted, Unavailable
 from flowpolicy.server.metrics import ServerMetrics
-from flowpolicy.server.models import ModelDescription, Payload, ServedModel
+from flowpolicy.server.models import Payload, ServedModel
+from flowpolicy.server.requests import ActInput, ActResult, resolve_model
+from flowpolicy.v1.spec import ModelSpec
 
 
 @dataclass(frozen=True)
@@ -44,28 +45,6 @@ class BatchingOptions:
     # A lone request at an idle worker runs on the event loop itself when a pass of one takes at most
     # this (docs/serving.md, "Hot path"); 0 = always through the worker thread.
     inline_max_s: float = 0.0
-
-
-@dataclass(frozen=True)
-class ActResult:
-    """A computed action chunk and how it was computed."""
-
-    request_id: str
-    model: str
-    version: str
-    actions: np.ndarray  # (executed_steps, Da) float32
-    queue_wait_s: float
-    compute_s: float
-    server_s: float
-    batch_size: int
-    history_reset: bool
-    observe_only: bool = False
-
-    @property
-    def latency_s(self) -> float | None:
-        """What the request-duration histogram records: observe-only frames cost no inference and
-        would drag the latency quantiles towards zero, so they are counted but not timed."""
-        return None if self.observe_only else self.server_s
 
 
 @dataclass
@@ -138,11 +117,11 @@ class Engine:
             b.stop(drain=False, timeout=timeout)
 
     # ---- models ------------------------------------------------------------------------------
-    def describe(self, name: str = "") -> ModelDescription:
+    def describe(self, name: str = "") -> ModelSpec:
         """A model's description; '' means the only model (NotFound / InvalidArgument otherwise)."""
         return self.models[resolve_model(name, self.obs_specs)].description
 
-    def descriptions(self) -> list[ModelDescription]:
+    def descriptions(self) -> list[ModelSpec]:
         return [m.description for m in self.models.values()]
 
     # ---- streams -----------------------------------------------------------------------------

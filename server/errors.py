@@ -1,13 +1,13 @@
-"""Typed serving errors: each carries the gRPC status code a client receives and one clear line.
+"""Typed serving errors: each carries a status name a client receives and one clear line.
 
-The engine, codec and batcher raise these; the transports (gRPC servicer, zenoh) map them to
-their own status encoding. Anything else escaping a request is a server bug: it is logged with
-its traceback on the server and the client sees INTERNAL with a short message, never the trace.
+The engine, codec and batcher raise these; the transports (gRPC servicer, zenoh) answer them in
+their own encoding. `code` is the name of a google.rpc status code ("INVALID_ARGUMENT"): the same
+names gRPC's StatusCode and the flowpolicy.v1 Status message use, so no transport type leaks into
+the engine. Anything else escaping a request is a server bug: it is logged with its traceback on
+the server and the client sees INTERNAL with a short message, never the trace.
 """
 
 from __future__ import annotations
-
-import grpc
 
 MAX_ECHO_CHARS = 128  # a client-supplied string quoted in an error is cut to this many characters
 
@@ -18,9 +18,9 @@ def clip(text: str, limit: int = MAX_ECHO_CHARS) -> str:
 
 
 class ServingError(Exception):
-    """A request-level failure with a gRPC status code and a one-line message."""
+    """A request-level failure with a status name and a one-line message."""
 
-    code: grpc.StatusCode = grpc.StatusCode.INTERNAL
+    code: str = "INTERNAL"
 
     def __init__(self, message: str):
         super().__init__(message)
@@ -33,7 +33,7 @@ class ServingError(Exception):
 class InvalidArgument(ServingError):
     """A malformed request; the message names the field and the expected value."""
 
-    code = grpc.StatusCode.INVALID_ARGUMENT
+    code = "INVALID_ARGUMENT"
 
     def __init__(self, field: str, expected: str, got: str | None = None):
         msg = f"{field}: expected {expected}" + (f", got {got}" if got is not None else "")
@@ -44,24 +44,24 @@ class InvalidArgument(ServingError):
 
 
 class NotFound(ServingError):
-    code = grpc.StatusCode.NOT_FOUND
+    code = "NOT_FOUND"
 
 
 class ResourceExhausted(ServingError):
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+    code = "RESOURCE_EXHAUSTED"
 
 
 class DeadlineExceeded(ServingError):
-    code = grpc.StatusCode.DEADLINE_EXCEEDED
+    code = "DEADLINE_EXCEEDED"
 
 
 class Unavailable(ServingError):
-    code = grpc.StatusCode.UNAVAILABLE
+    code = "UNAVAILABLE"
 
 
 class Cancelled(ServingError):
-    code = grpc.StatusCode.CANCELLED
+    code = "CANCELLED"
 
 
 class InternalError(ServingError):
-    code = grpc.StatusCode.INTERNAL
+    code = "INTERNAL"

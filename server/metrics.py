@@ -15,7 +15,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, star
 
 if TYPE_CHECKING:
     from flowpolicy.server.batcher import DynamicBatcher
-    from flowpolicy.server.models import ModelDescription
+    from flowpolicy.v1.spec import ModelSpec
 
 LATENCY_BUCKETS = (0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01,
                    0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0)
@@ -59,7 +59,7 @@ class ServerMetrics:
         self._transports: list[str] = ["grpc"]
 
     # ---- wiring ------------------------------------------------------------------------------
-    def set_model_info(self, d: "ModelDescription") -> None:
+    def set_model_info(self, d: "ModelSpec") -> None:
         self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1)
         self._models.append(d.name)
         for transport in self._transports:

@@ -23,6 +23,7 @@ import torch
 from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy
+from flowpolicy.v1.spec import ModelSpec
 
 # Inference backends. "folded": the U-Net with every convolution reduced to the taps that can touch real
 # input at the checkpoint's horizon (exact; 2.5-9x faster than eager on CPU for the paper-size net);
@@ -32,26 +33,6 @@ from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy
 BACKENDS = ("auto", "onnx", "folded", "eager")
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ModelDescription:
-    """The public spec of a served model (ModelInfo on the wire)."""
-
-    name: str
-    n_points: int
-    state_dim: int
-    action_dim: int
-    n_obs_steps: int
-    n_action_steps: int
-    executed_steps: int
-    horizon: int
-    method: str
-    version: str
-    device: str
-    task: str
-    obs_meta: dict
-    max_batch_size: int
 
 
 @dataclass(frozen=True)
@@ -126,12 +107,9 @@ class ServedModel:
         # numpy views of the same memory: rows are written with numpy's copy (no torch op per row)
         self._points_np, self._agent_np, self._noise_np = (t.numpy() for t in (self._points, self._agent, self._noise))
         self._rng = torch.Generator().manual_seed(seed)  # noise for requests without a seed
-        self.description = ModelDescription(
-            name=self.name, n_points=s.n_points, state_dim=s.state_dim, action_dim=s.action_dim,
-            n_obs_steps=s.n_obs_steps, n_action_steps=s.n_action_steps, executed_steps=s.executed_steps,
-            horizon=s.horizon, method=ckpt.method, version=version, device=str(self.device),
-            task=ckpt.task, obs_meta=dict(ckpt.obs_meta), max_batch_size=max_batch_size,
-        )
+        self.description = ModelSpec.from_policy(
+            s, name=self.name, task=ckpt.task, obs_meta=ckpt.obs_meta, method=ckpt.method, version=version,
+            device=str(self.device), max_batch_size=max_batch_size)
 
     @classmethod
     def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int,

@@ -15,7 +15,7 @@ Act deserializer sees the wire size and hands the reader an `Oversized` in place
 from __future__ import annotations
 
 import asyncio
-import json
+import dataclasses
 import logging
 import time
 
@@ -23,18 +23,18 @@ import grpc
 from google.protobuf.message import DecodeError
 
 from flowpolicy.server.batcher import Ticket
-from flowpolicy.server.codec import decode_act_request, encode_tensor
-from flowpolicy.server.engine import ActResult, Engine
+from flowpolicy.server import codec
+from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES, INTERNAL_MESSAGE
+from flowpolicy.server.engine import Engine
 from flowpolicy.server.errors import ServingError
 from flowpolicy.server.metrics import ServerMetrics
-from flowpolicy.server.models import ModelDescription
+from flowpolicy.server.requests import ActResult, model_label
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
 
 TRANSPORT = "grpc"
-DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024  # the Python client's send limit
 GRPC_MAX_MESSAGE = 2**31 - 1                   # gRPC's message lengths are int32
 PIPELINE_DEPTH = 64  # requests one stream may have in flight before the server stops reading it
 _END = object()      # the client half-closed (or the read failed)
@@ -93,15 +93,6 @@ def add_to_server(servicer: "PolicyServicer", server, max_request_bytes: int) ->
     server.add_registered_method_handlers(name, handlers)
 
 
-def model_info_pb(d: ModelDescription, max_request_bytes: int = 0) -> pb.ModelInfo:
-    return pb.ModelInfo(
-        name=d.name, n_points=d.n_points, state_dim=d.state_dim, action_dim=d.action_dim,
-        n_obs_steps=d.n_obs_steps, n_action_steps=d.n_action_steps, executed_steps=d.executed_steps,
-        horizon=d.horizon, method=d.method, version=d.version, device=d.device, task=d.task,
-        obs_meta_json=json.dumps(d.obs_meta, sort_keys=True), max_batch_size=d.max_batch_size,
-        max_request_bytes=max_request_bytes)
-
-
 class PolicyServicer(pb_grpc.PolicyServiceServicer):
     def __init__(self, engine: Engine, metrics: ServerMetrics | None = None,
                  max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES):
@@ -114,14 +105,16 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
     # ---- unary -------------------------------------------------------------------------------
     async def ListModels(self, request: pb.ListModelsRequest, context) -> pb.ListModelsResponse:
-        return pb.ListModelsResponse(models=[model_info_pb(d, self.max_request_bytes)
-                                             for d in self.engine.descriptions()])
+        return pb.ListModelsResponse(models=[self._model_info(d) for d in self.engine.descriptions()])
 
     async def GetModelInfo(self, request: pb.GetModelInfoRequest, context) -> pb.ModelInfo:
         try:
-            return model_info_pb(self.engine.describe(request.model), self.max_request_bytes)
+            return self._model_info(self.engine.describe(request.model))
         except ServingError as e:
-            await context.abort(e.code, e.message)
+            await context.abort(grpc.StatusCode[e.code], e.message)
+
+    def _model_info(self, spec) -> pb.ModelInfo:
+        return codec.model_info(dataclasses.replace(spec, max_request_bytes=self.max_request_bytes))
 
     # ---- Act ---------------------------------------------------------------------------------
     def begin_drain(self) -> None:
@@ -202,22 +195,21 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         if type(msg) is Oversized:
             if self.metrics:
                 self.metrics.request_too_large(TRANSPORT)
-            return self._error(msg.request_id, None, grpc.StatusCode.INVALID_ARGUMENT,
+            return self._error(msg.request_id, None, "INVALID_ARGUMENT",
                                f"request: expected at most {self.max_request_bytes} bytes (the server's "
                                f"--max-request-bytes), got {msg.nbytes} bytes")
         try:
-            inp = decode_act_request(msg, self.engine.obs_specs)
+            inp = codec.decode_act_request(msg, self.engine.obs_specs)
             r = self.engine.enqueue(sid, inp, received=received, deadline=deadline)
         except ServingError as e:
             return self._error(msg.request_id[:128], self._model_label(msg.model), e.code, e.message)
         except Exception:
             log.exception("stream %d: request %r failed", sid, msg.request_id[:128])
-            return self._error(msg.request_id[:128], self._model_label(msg.model), grpc.StatusCode.INTERNAL,
-                               "internal server error (logged on the server)")
+            return self._error(msg.request_id[:128], self._model_label(msg.model), "INTERNAL", INTERNAL_MESSAGE)
         if isinstance(r, ActResult):  # observe-only or computed inline: answered at once
             if self.metrics:
                 self.metrics.observe_request(r.model, TRANSPORT, "OK", r.latency_s)
-            return ok_response(r)
+            return codec.ok_response(r)
         return r
 
     async def _response(self, item: pb.ActResponse | Ticket) -> pb.ActResponse:
@@ -233,37 +225,16 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             raise
         except Exception:
             log.exception("request %r failed", c.request_id)
-            return self._error(c.request_id, c.model, grpc.StatusCode.INTERNAL,
-                               "internal server error (logged on the server)")
+            return self._error(c.request_id, c.model, "INTERNAL", INTERNAL_MESSAGE)
         if self.metrics:
             self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
-        return ok_response(result)
+        return codec.ok_response(result)
 
-    def _error(self, rid: str, label: str | None, code: grpc.StatusCode, message: str,
+    def _error(self, rid: str, label: str | None, code: str, message: str,
                received: float | None = None) -> pb.ActResponse:
-        """An error answer; for a request that was queued, timings.server_ms says how long after its
-        arrival it was answered (how late a DEADLINE_EXCEEDED came, as the server saw it)."""
         if self.metrics:
-            self.metrics.observe_request(label, TRANSPORT, code.name, None)
-        resp = pb.ActResponse(request_id=rid, status=pb.Status(code=code.value[0], message=message),
-                              model=label or "")
-        if received is not None:
-            resp.timings.server_ms = (time.monotonic() - received) * 1e3
-        return resp
+            self.metrics.observe_request(label, TRANSPORT, code, None)
+        return codec.error_response(rid, label, code, message, received)
 
     def _model_label(self, name: str) -> str | None:
-        """The served model a request addresses, if any (never an arbitrary client string)."""
-        specs = self.engine.obs_specs
-        if name in specs:
-            return name
-        if not name and len(specs) == 1:
-            return next(iter(specs))
-        return None
-
-
-def ok_response(r: ActResult) -> pb.ActResponse:
-    return pb.ActResponse(
-        request_id=r.request_id, status=pb.Status(code=0), actions=encode_tensor(r.actions),
-        model=r.model, model_version=r.version, history_reset=r.history_reset,
-        timings=pb.Timings(queue_wait_ms=r.queue_wait_s * 1e3, compute_ms=r.compute_s * 1e3,
-                           server_ms=r.server_s * 1e3, batch_size=r.batch_size))
+        return model_label(name, self.engine.obs_specs)

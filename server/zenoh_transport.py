@@ -4,7 +4,7 @@
     ...
     await transport.close()
 
-Key expressions and payloads (flowpolicy.client.zenoh_keys defines them):
+Key expressions and payloads (flowpolicy.v1.zenoh_keys defines them):
     flowpolicy/<model>/act?session=<id>          ActRequest -> ActResponse
     flowpolicy/<model>/act?session=<id>;close    (no payload) frees the session -> ActResponse OK
     flowpolicy/<model>/info                      -> ModelInfo
@@ -23,6 +23,7 @@ may block (zenoh's congestion control) and must not stall the event loop that gR
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import re
 import threading
@@ -31,18 +32,17 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
-import grpc
 import zenoh
 from google.protobuf.message import DecodeError
 
-from flowpolicy.client.zenoh_keys import (
-    CLOSE_PARAM, SESSION_PARAM, act_key, encoding, info_key, zenoh_config, zenoh_error_line)
-from flowpolicy.server.codec import decode_act_request
+from flowpolicy.server import codec
+from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES, INTERNAL_MESSAGE
 from flowpolicy.server.engine import Engine
 from flowpolicy.server.errors import InvalidArgument, ServingError, clip
 from flowpolicy.server.metrics import ServerMetrics
-from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES, model_info_pb, ok_response
 from flowpolicy.v1 import policy_pb2 as pb
+from flowpolicy.v1.zenoh_keys import (
+    CLOSE_PARAM, SESSION_PARAM, act_key, encoding, info_key, zenoh_config, zenoh_error_line)
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +146,8 @@ class ZenohTransport:
         for name in self.engine.models:
             self._queryables.append(self._z.declare_queryable(
                 act_key(name), lambda q, m=name: self._on_query(q, m), complete=True))
-            info = model_info_pb(self.engine.models[name].description, self.max_request_bytes).SerializeToString()
+            spec = dataclasses.replace(self.engine.models[name].description, max_request_bytes=self.max_request_bytes)
+            info = codec.model_info(spec).SerializeToString()
             self._queryables.append(self._z.declare_queryable(
                 info_key(name), lambda q, k=info_key(name), b=info: self._reply_now(q, k, b, "ModelInfo"),
                 complete=True))
@@ -161,10 +162,10 @@ class ZenohTransport:
             if not refused:
                 self._pending += 1
         if refused:
-            code, msg = ((grpc.StatusCode.UNAVAILABLE, "server is shutting down; reconnect to another replica")
-                         if self._closing else (grpc.StatusCode.RESOURCE_EXHAUSTED, "too many zenoh queries waiting"))
+            code, msg = (("UNAVAILABLE", "server is shutting down; reconnect to another replica")
+                         if self._closing else ("RESOURCE_EXHAUSTED", "too many zenoh queries waiting"))
             self._count(model, code)
-            resp = pb.ActResponse(status=pb.Status(code=code.value[0], message=msg), model=model)
+            resp = codec.error_response("", model, code, msg)
             self._reply_now(query, act_key(model), resp.SerializeToString(), "ActResponse")
             return
         work = self._handle(query, model, received)
@@ -193,9 +194,8 @@ class ZenohTransport:
             data, error, message = await self._answer(query, model, received)
         except Exception:
             log.exception("zenoh: query on %s failed", key)
-            self._count(model, grpc.StatusCode.INTERNAL)
-            resp = pb.ActResponse(status=pb.Status(code=grpc.StatusCode.INTERNAL.value[0],
-                                                   message="internal server error (logged on the server)"))
+            self._count(model, "INTERNAL")
+            resp = codec.error_response("", None, "INTERNAL", INTERNAL_MESSAGE)
             data, error, message = resp.SerializeToString(), False, "ActResponse"
         finally:
             self._done()
@@ -210,14 +210,13 @@ class ZenohTransport:
         session_id = params.get(SESSION_PARAM)
         if session_id is not None and params.get(CLOSE_PARAM) is not None:
             self.sessions.close(session_id)
-            return pb.ActResponse(status=pb.Status(code=0), model=model).SerializeToString(), False, "ActResponse"
+            return pb.ActResponse(status=codec.status("OK"), model=model).SerializeToString(), False, "ActResponse"
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             msg = pb.ActRequest.FromString(payload)
         except DecodeError:
-            self._count(model, grpc.StatusCode.INVALID_ARGUMENT)
-            status = pb.Status(code=grpc.StatusCode.INVALID_ARGUMENT.value[0],
-                               message="payload: expected a serialized flowpolicy.v1.ActRequest")
+            self._count(model, "INVALID_ARGUMENT")
+            status = codec.status("INVALID_ARGUMENT", "payload: expected a serialized flowpolicy.v1.ActRequest")
             return status.SerializeToString(), True, "Status"
         rid = msg.request_id[:128]
         label = model if msg.model in ("", model) else None  # never an arbitrary client string
@@ -235,25 +234,23 @@ class ZenohTransport:
                 raise InvalidArgument("model", f"{model!r} (the key expression's model) or empty", repr(clip(msg.model)))
             if not msg.model:
                 msg.model = model
-            inp = decode_act_request(msg, self.engine.obs_specs)  # NOT_FOUND for a model nobody serves
+            inp = codec.decode_act_request(msg, self.engine.obs_specs)  # NOT_FOUND for a model nobody serves
             sid = self.sessions.stream(session_id, received)
             result = await self.engine.submit(sid, inp, received=received)
         except ServingError as e:
             self._count(label, e.code)
-            resp = pb.ActResponse(request_id=rid, status=pb.Status(code=e.code.value[0], message=e.message),
-                                  model=model)
-            return resp.SerializeToString(), False, "ActResponse"
+            return codec.error_response(rid, model, e.code, e.message).SerializeToString(), False, "ActResponse"
         if self.metrics:
             self.metrics.observe_request(result.model, TRANSPORT, "OK", result.latency_s)
-        return ok_response(result).SerializeToString(), False, "ActResponse"
+        return codec.ok_response(result).SerializeToString(), False, "ActResponse"
 
     def _done(self) -> None:
         with self._count_lock:
             self._pending -= 1
 
-    def _count(self, model: str | None, code: grpc.StatusCode) -> None:
+    def _count(self, model: str | None, code: str) -> None:
         if self.metrics:
-            self.metrics.observe_request(model, TRANSPORT, code.name, None)
+            self.metrics.observe_request(model, TRANSPORT, code, None)
 
     async def _sweep(self) -> None:
         """Free the histories of sessions that went quiet (zenoh has no stream end to notice)."""

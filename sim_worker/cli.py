@@ -71,19 +71,17 @@ def _connect(args):
 
 def _prepare(args, client):
     """Model spec from the server, this worker's pipeline, and the check of one against the other."""
-    from flowpolicy.sim_worker.compat import pipeline_for_model, require_fit
     from flowpolicy.sim_worker.envs import make_env
-    from flowpolicy.sim_worker.remote_policy import model_view
+    from flowpolicy.sim_worker.model_fit import pipeline_for_model, require_fit
     from flowpolicy.sim_worker.tasks import resolve_task
 
     task = resolve_task(args.task)
     info = client.model_info(args.model)
-    view = model_view(info)
-    cfg = pipeline_for_model(task, view, obs_overrides(args))
+    cfg = pipeline_for_model(task, info, obs_overrides(args))
     env = make_env(task)
     dims = (env.state_dim, env.action_dim)
     env.close()
-    warnings = require_fit(cfg, task, *dims, view, allow_mismatch=args.allow_mismatch)
+    warnings = require_fit(cfg, task, *dims, info, allow_mismatch=args.allow_mismatch)
     return task, info, cfg, warnings
 
 

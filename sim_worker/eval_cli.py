@@ -15,6 +15,7 @@ import sys
 
 from flowpolicy.sim_worker.cli_common import add_obs_args, fail, user_errors
 from flowpolicy.sim_worker.seeding import STREAMS
+from flowpolicy.v1.spec import ModelSpec
 
 LAYOUT_STREAMS = sorted(STREAMS)
 
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     with user_errors("fp-eval"):
         from flowpolicy.sim_worker.cli_common import obs_overrides
-        from flowpolicy.sim_worker.compat import ModelView, pipeline_for_model, require_fit
+        from flowpolicy.sim_worker.model_fit import pipeline_for_model, require_fit
         from flowpolicy.sim_worker.local_policy import LocalPolicy
         from flowpolicy.sim_worker.runner import run_episodes
         from flowpolicy.sim_worker.seeding import parse_seeds
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         policy = LocalPolicy(args.ckpt, device=args.device, noise_seed=args.noise_seed)
         task = resolve_task(args.task or policy.ckpt.task)
         s = policy.spec
-        model = ModelView(s.n_points, s.state_dim, s.action_dim, policy.ckpt.task, policy.obs_meta, policy.ckpt.name)
+        model = ModelSpec.from_policy(s, name=policy.ckpt.name, task=policy.ckpt.task, obs_meta=policy.obs_meta)
         cfg = pipeline_for_model(task, model, obs_overrides(args))
         from flowpolicy.sim_worker.envs import make_env
         env = make_env(task)

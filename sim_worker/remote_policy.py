@@ -8,14 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowpolicy.sim_worker.compat import ModelView
-
-
-def model_view(info) -> ModelView:
-    """flowpolicy.client.ModelInfo -> what the pipeline checks need."""
-    return ModelView(int(info.n_points), int(info.state_dim), int(info.action_dim), info.task or "",
-                     dict(info.obs_meta or {}), info.name)
-
 
 class RemotePolicy:
     def __init__(self, client, info, *, timeout_s: float | None = None):

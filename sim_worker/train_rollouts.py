@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+from flowpolicy.v1.spec import ModelSpec
+
 
 def top_k_mean(history: list[dict], k: int = 5) -> float | None:
     """Mean of the k best in-training success rates (fewer if fewer were recorded); None if there are none."""
@@ -31,12 +33,12 @@ def rollout_hook(task_name: str, obs_meta: dict, spec, *, episodes: int, seed: i
         raise ValueError(f"rollout episodes must be >= 1, got {episodes}")
     if layouts not in ROLLOUT_LAYOUTS:
         raise ValueError(f"rollout layouts must be one of {', '.join(ROLLOUT_LAYOUTS)}, got {layouts!r}")
-    from flowpolicy.sim_worker.compat import ModelView, pipeline_for_model, require_fit
+    from flowpolicy.sim_worker.model_fit import pipeline_for_model, require_fit
     from flowpolicy.sim_worker.envs import make_env
     from flowpolicy.sim_worker.tasks import resolve_task
 
     task = resolve_task(task_name)
-    model = ModelView(spec.n_points, spec.state_dim, spec.action_dim, task.name, obs_meta, "trained policy")
+    model = ModelSpec.from_policy(spec, name="trained policy", task=task.name, obs_meta=obs_meta)
     cfg = pipeline_for_model(task, model)
     env = make_env(task)
     try:

@@ -43,7 +43,8 @@ def test_spec_fits_the_observation_pipeline(path):
     import torch
 
     from flowpolicy.policy.checkpoint import load_checkpoint
-    from flowpolicy.sim_worker.compat import ModelView, pipeline_for_model, require_fit
+    from flowpolicy.sim_worker.model_fit import pipeline_for_model, require_fit
+    from flowpolicy.v1.spec import ModelSpec
     from flowpolicy.sim_worker.envs import make_env
     from flowpolicy.sim_worker.observation import ObservationPipeline
     from flowpolicy.sim_worker.seeding import layout_seed
@@ -52,7 +53,7 @@ def test_spec_fits_the_observation_pipeline(path):
     ck = load_checkpoint(path)
     s = ck.spec
     task = resolve_task(ck.task)
-    model = ModelView(s.n_points, s.state_dim, s.action_dim, ck.task, ck.obs_meta, ck.name)
+    model = ModelSpec.from_policy(s, name=ck.name, task=ck.task, obs_meta=ck.obs_meta)
     cfg = pipeline_for_model(task, model)
     env = make_env(task)
     try:

@@ -13,7 +13,7 @@ import pytest
 
 from flowpolicy.client import ActionChunkQueue, PolicyClient, PolicyError, ServerUnavailable, connect
 from flowpolicy.client.zenoh_client import ZenohPolicyClient
-from flowpolicy.client.zenoh_keys import parse_target
+from flowpolicy.v1.zenoh_keys import parse_target
 from tests.server.serving_helpers import GatedModel, load_model, random_obs
 from tests.server.test_zenoh import free_endpoint, start_zenoh_server
 

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from flowpolicy.policy.config import PolicySpec
-from flowpolicy.server.codec import ActInput, decode_act_request, decode_tensor, encode_tensor
+from flowpolicy.server.codec import decode_act_request, decode_tensor, encode_tensor
+from flowpolicy.server.requests import ActInput
 from flowpolicy.server.errors import InvalidArgument, NotFound, ServingError
 from flowpolicy.v1 import policy_pb2 as pb
 
@@ -78,7 +79,7 @@ def test_each_bad_field_is_named_with_its_expected_value(mutate, code, field, ex
     with pytest.raises(ServingError) as ei:
         decode_act_request(req, SPECS)
     err = ei.value
-    assert err.code.name == code
+    assert err.code == code
     assert field in err.message and expected in err.message
     assert "\n" not in err.message
 
@@ -162,3 +163,18 @@ def test_arbitrary_bytes_parse_error_or_typed_result(blob):
         decode_act_request(req, SPECS)
     except ServingError:
         pass
+
+
+def test_status_names_are_grpc_codes_and_cover_every_serving_error():
+    import grpc
+
+    from flowpolicy.server import errors
+    from flowpolicy.server.codec import STATUS_CODES, error_response
+
+    for name, number in STATUS_CODES.items():
+        assert grpc.StatusCode[name].value[0] == number
+    kinds = [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, ServingError)]
+    assert len(kinds) >= 7 and all(k.code in STATUS_CODES for k in kinds)
+    resp = error_response("r1", "door-open", "RESOURCE_EXHAUSTED", "queue full")
+    assert (resp.request_id, resp.status.code, resp.status.message) == ("r1", 8, "queue full")
+    assert not resp.HasField("timings")

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from flowpolicy.server.codec import ActInput
+from flowpolicy.server.requests import ActInput
 from flowpolicy.server.engine import BatchingOptions, Engine
 from flowpolicy.server.errors import ResourceExhausted, Unavailable
 from flowpolicy.server.metrics import ServerMetrics

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from flowpolicy.client import PolicyClient
-from flowpolicy.server.servicer import DEFAULT_MAX_REQUEST_BYTES, transport_limit
+from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
+from flowpolicy.server.servicer import transport_limit
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 from tests.server.serving_helpers import metric_value, scrape, start_server

@@ -15,7 +15,7 @@ import zenoh
 from flowpolicy.client import PolicyClient, PolicyError
 from flowpolicy.client.errors import code_name
 from flowpolicy.client.zenoh_client import ZenohPolicyClient
-from flowpolicy.client.zenoh_keys import act_key, encoding, info_key, zenoh_config
+from flowpolicy.v1.zenoh_keys import act_key, encoding, info_key, zenoh_config
 from flowpolicy.server.cli import main
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.server.engine import Engine

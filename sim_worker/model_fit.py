@@ -1,6 +1,6 @@
-"""Checks a model's observation spec against this worker's pipeline before the first step.
+"""Whether a model fits this worker's task and observation pipeline, checked before the first step.
 
-A model (local checkpoint or a server's ModelInfo) states the point count, state and action sizes
+A model (its ModelSpec, from a local checkpoint or a server's ModelInfo) states the point count, state and action sizes
 it takes, the task it was trained on and the pipeline settings of its training data (obs_meta).
 The pipeline follows obs_meta where it is known (camera, image size, crop), takes the model's point
 count, and every remaining difference is an error unless explicitly allowed.
@@ -8,29 +8,18 @@ count, and every remaining difference is an error unless explicitly allowed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 from flowpolicy.sim_worker.observation import ObsConfig
 from flowpolicy.sim_worker.tasks import Task, TaskError, resolve_task
+from flowpolicy.v1.spec import ModelSpec
 
 
 class SpecMismatchError(ValueError):
     """The model does not fit this pipeline / task; str() is one line listing every difference."""
 
 
-@dataclass
-class ModelView:
-    """What the checks need to know about a model, from a checkpoint or from ModelInfo."""
-
-    n_points: int
-    state_dim: int
-    action_dim: int
-    task: str = ""
-    obs_meta: dict = field(default_factory=dict)
-    name: str = ""
-
-
-def pipeline_for_model(task: Task, model: ModelView, overrides: dict | None = None) -> ObsConfig:
+def pipeline_for_model(task: Task, model: ModelSpec, overrides: dict | None = None) -> ObsConfig:
     """Task defaults, then the model's recorded pipeline (same env kind, world frame), then user flags;
     the point count is the model's unless the user forces another (reported by ``check_model``)."""
     cfg = ObsConfig.for_task(task)
@@ -43,7 +32,7 @@ def pipeline_for_model(task: Task, model: ModelView, overrides: dict | None = No
     return replace(cfg, n_points=int(model.n_points)).with_overrides(**(overrides or {}))
 
 
-def check_model(cfg: ObsConfig, task: Task, state_dim: int, action_dim: int, model: ModelView) -> list[str]:
+def check_model(cfg: ObsConfig, task: Task, state_dim: int, action_dim: int, model: ModelSpec) -> list[str]:
     """Every difference between (pipeline, env) and the model, as short phrases; [] when it fits."""
     problems = []
     if cfg.n_points != model.n_points:
@@ -63,7 +52,7 @@ def check_model(cfg: ObsConfig, task: Task, state_dim: int, action_dim: int, mod
     return problems
 
 
-def require_fit(cfg: ObsConfig, task: Task, state_dim: int, action_dim: int, model: ModelView,
+def require_fit(cfg: ObsConfig, task: Task, state_dim: int, action_dim: int, model: ModelSpec,
                 allow_mismatch: bool = False) -> list[str]:
     """Raise SpecMismatchError unless the model fits; with allow_mismatch only the sizes are fatal
     (those would fail on the first step anyway) and the rest is returned as warnings."""
