@@ -113,16 +113,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2) -> dict:
-    from . import backends, nfe, pipeline, serve, train_speed
+    from . import backends, nfe, pipeline, serving, throughput, train_speed
     preset = preset or ("cpu-small" if quick else "paper")
     q = quick
     return {
         "quick": q, "preset": preset,
         "nfe": nfe.run(preset, 512, 5 if q else 30),
         "backends": backends.run(preset, 512, (1, 32), 5 if q else 20, compile=False),
-        "serve": serve.serve(preset, 512, threads, 60 if q else 300, 2 if q else 3),
-        "throughput": serve.throughput(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
-                                       1 if q else 2, plot),
+        "serve": serving.serve(preset, 512, threads, 60 if q else 300, 2 if q else 3),
+        "throughput": throughput.run(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
+                                     1 if q else 2, plot),
         "pipeline": pipeline.run(steps=30 if q else 200),
         "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20),
     }
@@ -168,12 +168,12 @@ def _main(argv: list[str] | None) -> int:
         result = backends.run(args.preset, args.points, tuple(int(x) for x in args.batches.split(",")), args.runs,
                               compile=not args.no_compile)
     elif args.cmd == "serve":
-        from . import serve
-        result = serve.serve(args.preset, args.points, args.server_threads, args.requests)
+        from . import serving
+        result = serving.serve(args.preset, args.points, args.server_threads, args.requests)
     elif args.cmd == "throughput":
-        from . import serve
-        result = serve.throughput(args.preset, args.points, args.server_threads,
-                                  [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
+        from . import throughput
+        result = throughput.run(args.preset, args.points, args.server_threads,
+                                [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
     elif args.cmd == "overload":
         from . import overload
         result = overload.run(args.preset, args.points, args.server_threads, args.streams, args.channels,

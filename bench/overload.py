@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import sys
 import tempfile
 import time
 import urllib.request
@@ -24,23 +23,14 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.bench.serving import observation, process
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 
+from .harness import fp_serve, random_model
+
 DEADLINE = grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
 EXHAUSTED = grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
-
-
-def fp_serve(ckpt: Path, tmp: Path, threads: int, extra: list[str], timeout: float = 120.0):
-    """fp-serve with defaults (max-queue 256, max-batch 32, max-delay 2 ms) -> its ready JSON plus "pid"."""
-    ready = tmp / "overload-ready.json"
-    cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0",
-           "--metrics-port", "0", "--threads", str(threads), "--ready-file", str(ready), "--log-level", "WARNING",
-           *extra]
-    return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)}, timeout=timeout)
 
 
 def rss_mb(pid: int) -> float:
@@ -177,16 +167,16 @@ def _merge(rows: list[dict]) -> dict:
 def run(preset: str = "tiny", n_points: int = 64, threads: int = 1, streams: int = 128, channels: int = 8,
         in_flight: int = 4, duration_s: float = 60.0, budget_ms: int = 5, short_fraction: float = 0.25,
         rounds: int = 2, warm_s: float = 3.0, server_args: tuple[str, ...] = ()) -> dict:
-    rng = np.random.default_rng(0)
-    obs = [observation(rng, n_points) for _ in range(16)]
     # the short-budget streams are spread evenly over the stream indices, so over the channels too
     short = set(np.linspace(0, streams, int(round(streams * short_fraction)), endpoint=False).astype(int).tolist())
     plans = {"without_budgets": [0] * streams,
              "with_short_budgets": [budget_ms if k in short else 0 for k in range(streams)]}
     with tempfile.TemporaryDirectory(prefix="fp-bench-overload-") as tmp:
         tmp = Path(tmp)
-        ckpt = make_random_checkpoint(tmp / "bench.pt", preset, n_points)
-        with fp_serve(ckpt, tmp, threads, list(server_args)) as info:
+        ckpt, obs = random_model(tmp, preset, n_points, n_obs=16)
+        # fp-serve's own defaults (max-queue 256, max-batch 32, max-delay 2 ms) unless server_args say otherwise;
+        # /metrics on a free port: the mean batch size is read from it
+        with fp_serve(ckpt, tmp / "overload-ready.json", threads, *server_args, metrics_port=0) as info:
             pid = info["pid"]
             addr, mport = f"127.0.0.1:{info['port']}", info["metrics_port"]
             asyncio.run(phase(addr, channels, streams, in_flight, warm_s, obs, plans["without_budgets"]))

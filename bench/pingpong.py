@@ -1,10 +1,11 @@
-"""A bare gRPC bidi ping-pong server and clients: the transport floor under Act.
+"""Bare ping-pong servers and clients over gRPC and zenoh: the transport floor under Act.
 
-The server answers every message on a stream with a fixed reply of `--reply-bytes`; the
-clients send messages of the size of a serialized ActRequest. Comparing this with Act over the
-same loopback isolates what the policy server adds (codec, history, batcher, thread hops).
+A server answers every message with a fixed reply of `--reply-bytes`; the clients send messages of
+the size of a serialized ActRequest (`floor_messages`). Comparing this with Act over the same
+loopback isolates what the policy server adds (codec, history, batcher, thread hops).
 
     python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/pp.json
+    python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/zpp.json --zenoh-listen tcp/127.0.0.1:7448
 """
 
 from __future__ import annotations
@@ -15,17 +16,41 @@ import json
 import os
 import queue
 import signal
+import threading
 import time
 
 import grpc
 
+from flowpolicy.client.protocol import build_request
+from flowpolicy.v1 import policy_pb2 as pb
+
 METHOD = "/flowpolicy.bench.PingPong/Exchange"
+ZENOH_KEY = "flowpolicy-bench/pingpong"
+
+
+def floor_messages(obs) -> tuple[pb.ActRequest, pb.ActResponse]:
+    """A real Act request for `obs` and a response of the served size: the bare ping-pong servers echo
+    payloads of exactly these sizes, so the transport floor is measured on the same bytes."""
+    req = build_request("0123456789ab-1", "bench", *obs, reset=False, timeout_s=30, noise_seed=None)
+    resp = pb.ActResponse(request_id="0123456789ab-1", status=pb.Status(code=0), model="bench",
+                          model_version="0123456789ab", actions=pb.Tensor(shape=[3, 4], dtype=1, data=b"\0" * 48),
+                          timings=pb.Timings(queue_wait_ms=0.1, compute_ms=1.0, server_ms=1.2, batch_size=1))
+    return req, resp
 
 
 def _identity(b: bytes) -> bytes:
     return b
 
 
+def _ready(ready_file: str | None, info: dict) -> None:
+    """The ready file appears whole (written aside, then renamed): the parent polls for it."""
+    if ready_file:
+        with open(ready_file + ".tmp", "w") as f:
+            json.dump(info, f)
+        os.replace(ready_file + ".tmp", ready_file)
+
+
+# ---- gRPC ------------------------------------------------------------------------------------------
 async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None) -> None:
     reply = b"\x01" * reply_bytes
 
@@ -39,11 +64,7 @@ async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None) 
     server.add_generic_rpc_handlers((handler,))
     bound = server.add_insecure_port(f"{host}:{port}")
     await server.start()
-    if ready_file:
-        tmp = ready_file + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"port": bound}, f)
-        os.replace(tmp, ready_file)
+    _ready(ready_file, {"port": bound})
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -83,14 +104,52 @@ async def aio_round_trips(target: str, payload: bytes, n: int) -> list[float]:
     return out
 
 
+# ---- zenoh -----------------------------------------------------------------------------------------
+def serve_zenoh(endpoint: str, reply_bytes: int, ready_file: str | None) -> None:
+    """A queryable answering every query at once, from zenoh's own thread, with reply_bytes bytes."""
+    import zenoh
+
+    from flowpolicy.v1.zenoh_keys import zenoh_config
+    reply = b"\x01" * reply_bytes
+    z = zenoh.open(zenoh_config(listen=[endpoint]))
+
+    def on_query(q):
+        with q:
+            q.reply(ZENOH_KEY, reply)
+
+    qa = z.declare_queryable(ZENOH_KEY, on_query, complete=True)
+    _ready(ready_file, {"endpoint": endpoint})
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop.wait()
+    qa.undeclare()
+    z.close()
+
+
+def zenoh_round_trips(client, payload: bytes, n: int) -> list[float]:
+    """n closed-loop query/reply round trips to the zenoh ping-pong queryable through `client` (a
+    ZenohPolicyClient connected to it); seconds each."""
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        (reply,) = client.query(ZENOH_KEY, payload=payload, timeout_s=10.0)
+        reply.ok.payload.to_bytes()  # what a real client does with the answer
+        out.append(time.perf_counter() - t0)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flowpolicy.bench.pingpong", description=__doc__.split("\n\n")[0])
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=0)
     p.add_argument("--reply-bytes", type=int, required=True)
     p.add_argument("--ready-file")
+    p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="serve a zenoh queryable here instead of gRPC")
     args = p.parse_args(argv)
-    asyncio.run(serve(args.host, args.port, args.reply_bytes, args.ready_file))
+    if args.zenoh_listen:
+        serve_zenoh(args.zenoh_listen, args.reply_bytes, args.ready_file)
+    else:
+        asyncio.run(serve(args.host, args.port, args.reply_bytes, args.ready_file))
     return 0
 
 

@@ -6,41 +6,28 @@ server in its own process (the client runs in this one).
 
 Batching off = --max-batch-size 1; on = --max-batch-size 32 --max-delay-ms 2. The servers get
 OMP_NUM_THREADS=--torch-threads and the in-process call torch.set_num_threads(--torch-threads),
-so all three latency figures use the same compute.
+so all three latency figures use the same compute. `fp-bench serve` is `serve()`: this run without
+the throughput part, summarized.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import json
 import os
-import signal
-import subprocess
-import sys
 import tempfile
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
 from flowpolicy.client import AsyncPolicyClient, PolicyClient
-from flowpolicy.client.protocol import build_request
-from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.bench import pingpong
 from flowpolicy.server.models import BACKENDS
-from flowpolicy.v1 import policy_pb2 as pb
 
-
-def summarize(seconds: list[float]) -> dict:
-    ms = np.asarray(seconds) * 1e3
-    return {"n": int(ms.size), "p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90)),
-            "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean())}
-
-
-def observation(rng: np.random.Generator, n_points: int, state_dim: int = 9):
-    return rng.uniform(-1, 1, (n_points, 3)).astype(np.float32), rng.uniform(0, 1, state_dim).astype(np.float32)
+from . import pingpong
+from .harness import (fp_serve, pingpong_server, print_latency, random_model, random_observation, report,
+                      script_parser)
+from .timing import summarize, torch_threads
 
 
 class InProcess:
@@ -58,7 +45,7 @@ class InProcess:
         spec = self.model.spec
         self.hist = ObservationHistory(spec.n_obs_steps)
         rng = np.random.default_rng(0)
-        self.obs = [observation(rng, spec.n_points, spec.state_dim) for _ in range(64)]
+        self.obs = [random_observation(rng, spec.n_points, spec.state_dim) for _ in range(64)]
         self.i = 0
 
     def round_trips(self, n: int) -> list[float]:
@@ -71,36 +58,6 @@ class InProcess:
             times.append(time.perf_counter() - t0)
             self.i += 1
         return times
-
-
-@contextmanager
-def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float = 120.0):
-    """A server child process; yields its ready-file JSON plus the child's "pid"; SIGTERM and wait on exit."""
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, **(env or {})})
-    try:
-        deadline = time.monotonic() + timeout
-        while not ready.exists():
-            if p.poll() is not None:
-                raise RuntimeError(f"{cmd[2]} exited {p.returncode}: {p.stderr.read().strip()}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{cmd[2]} not ready after {timeout}s")
-            time.sleep(0.05)
-        yield {**json.loads(ready.read_text()), "pid": p.pid}
-    finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-
-
-def fp_serve(ckpt: Path, ready: Path, threads: int, max_batch: int, max_delay_ms: float, backend: str = "auto"):
-    cmd = [sys.executable, "-m", "flowpolicy.server.cli", "--ckpt", f"{ckpt}=bench", "--port", "0", "--backend", backend,
-           "--metrics-port", "-1", "--max-batch-size", str(max_batch), "--max-delay-ms", str(max_delay_ms), "--threads", str(threads),
-           "--ready-file", str(ready), "--log-level", "WARNING"]
-    return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)})
 
 
 def act_latency_sync(session, obs, n: int, parts: dict[str, list[float]] | None = None) -> list[float]:
@@ -138,7 +95,7 @@ async def act_latency_aio(addr: str, obs, n: int) -> list[float]:
 async def throughput(addr: str, streams: int, duration_s: float, n_points: int, warm_s: float = 0.5) -> dict:
     """`streams` closed-loop sessions for warm_s + duration_s; counts what completes in the window."""
     rng = np.random.default_rng(2)
-    obs = [observation(rng, n_points) for _ in range(64)]
+    obs = [random_observation(rng, n_points) for _ in range(64)]
     done: list[tuple[float, float, int]] = []  # (finish time, latency s, batch size)
 
     async def loop(client, k, t_end):
@@ -163,32 +120,22 @@ async def throughput(addr: str, streams: int, duration_s: float, n_points: int, 
     return out
 
 
-def floor_messages(obs) -> tuple[pb.ActRequest, pb.ActResponse]:
-    """A real Act request for `obs` and a response of the served size: the bare ping-pong servers echo
-    payloads of exactly these sizes, so the transport floor is measured on the same bytes."""
-    req = build_request("0123456789ab-1", "bench", *obs, reset=False, timeout_s=30, noise_seed=None)
-    resp = pb.ActResponse(request_id="0123456789ab-1", status=pb.Status(code=0), model="bench",
-                          model_version="0123456789ab", actions=pb.Tensor(shape=[3, 4], dtype=1, data=b"\0" * 48),
-                          timings=pb.Timings(queue_wait_ms=0.1, compute_ms=1.0, server_ms=1.2, batch_size=1))
-    return req, resp
-
-
 def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: float, streams: list[int],
         rounds: int = 3, backend: str = "auto") -> dict:
     """All servers run at once; the measurements are interleaved in `rounds` so that load from
     other processes on a shared machine hits every variant alike (medians over rounds)."""
     with tempfile.TemporaryDirectory(prefix="fp-bench-serving-") as tmp, ExitStack() as stack:
         tmp = Path(tmp)
-        ckpt = make_random_checkpoint(tmp / "bench.pt", preset, n_points)
-        rng = np.random.default_rng(0)
-        obs = [observation(rng, n_points) for _ in range(64)]
-        req, resp = floor_messages(obs[0])
+        ckpt, obs = random_model(tmp, preset, n_points)
+        req, resp = pingpong.floor_messages(obs[0])
         payload = req.SerializeToString()
-        pp = stack.enter_context(process([sys.executable, "-m", "flowpolicy.bench.pingpong", "--reply-bytes",
-                                          str(resp.ByteSize()), "--ready-file", str(tmp / "pp.json")], tmp / "pp.json"))
+        pp = stack.enter_context(pingpong_server(tmp / "pp.json", resp.ByteSize()))
         modes = {"batching_on": (32, 2.0), "batching_off": (1, 0.0)}
-        addrs = {m: f"127.0.0.1:{stack.enter_context(fp_serve(ckpt, tmp / f'{m}.json', threads, b, d, backend))['port']}"
-                 for m, (b, d) in modes.items()}
+        addrs = {}
+        for m, (batch, delay_ms) in modes.items():
+            info = stack.enter_context(fp_serve(ckpt, tmp / f"{m}.json", threads, "--backend", backend,
+                                                "--max-batch-size", str(batch), "--max-delay-ms", str(delay_ms)))
+            addrs[m] = f"127.0.0.1:{info['port']}"
         pp_addr = f"127.0.0.1:{pp['port']}"
         local = InProcess(ckpt, threads, backend)
         client = stack.enter_context(PolicyClient(addrs["batching_on"], timeout_s=30))
@@ -229,12 +176,7 @@ def _median_row(rows: list[dict]) -> dict:
 
 
 def print_report(r: dict) -> None:
-    print(f"model {r['preset']} ({r['n_points']} points), torch threads {r['torch_threads']}, "
-          f"{r['cpu_count']} CPUs (load {r['load_average'][0]:.1f}); request {r['request_bytes']} B, "
-          f"response {r['response_bytes']} B; medians of {r['rounds']} interleaved rounds")
-    print(f"{'latency (one stream)':<28}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}")
-    for name, s in r["latency"].items():
-        print(f"  {name:<26}{s['p50_ms']:>9.3f}{s['p90_ms']:>9.3f}{s['p99_ms']:>9.3f}")
+    print_latency(r, "latency (one stream)", f"medians of {r['rounds']} interleaved rounds")
     print("  where a gRPC Act call's time goes (p50 ms): " + ", ".join(
         f"{k} {v:.3f}" for k, v in r["breakdown_p50_ms"].items()))
     print(f"{'throughput':<28}{'streams':>8}{'req/s':>9}{'batch':>7}{'p50 ms':>9}{'p99 ms':>9}")
@@ -244,24 +186,34 @@ def print_report(r: dict) -> None:
                   f"{t.get('p50_ms', float('nan')):>9.2f}{t.get('p99_ms', float('nan')):>9.2f}")
 
 
+def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3) -> dict:
+    """fp-bench serve: Act over gRPC vs the same call in-process vs a bare gRPC ping-pong of the same
+    payload (asyncio clients), and where a gRPC call's time goes."""
+    with torch_threads(threads):  # the in-process reference runs with the servers' thread count
+        r = run(preset, n_points, threads, requests, 1.0, [], rounds)
+    lat = r["latency"]
+    inproc, grpc, floor = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"]
+    return {
+        "preset": preset, "n_points": n_points, "torch_threads": threads, "request_bytes": r["request_bytes"],
+        "inproc_p50_ms": inproc["p50_ms"], "inproc_p99_ms": inproc["p99_ms"],
+        "grpc_p50_ms": grpc["p50_ms"], "grpc_p99_ms": grpc["p99_ms"],
+        "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],
+        "floor_p50_ms": floor["p50_ms"], "floor_p99_ms": floor["p99_ms"],
+        "overhead_ratio": (grpc["p50_ms"] - inproc["p50_ms"]) / floor["p50_ms"],
+        "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
+        "latency": lat, "load_average": r["load_average"],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flowpolicy.bench.serving", description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="cpu-small", help="tiny | cpu-small | cpu-base | paper (random weights)")
-    p.add_argument("--n-points", type=int, default=512)
-    p.add_argument("--torch-threads", type=int, default=1)
-    p.add_argument("--latency-requests", type=int, default=300)
+    p = script_parser("python -m flowpolicy.bench.serving", __doc__, latency_requests=300)
     p.add_argument("--duration", type=float, default=3.0, help="seconds measured per throughput point")
     p.add_argument("--streams", type=int, nargs="+", default=[1, 8, 32])
-    p.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (medians reported)")
     p.add_argument("--backend", default="auto", choices=BACKENDS)
-    p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     r = run(args.preset, args.n_points, args.torch_threads, args.latency_requests, args.duration, args.streams,
             args.rounds, args.backend)
-    print_report(r)
-    if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=2))
-    return 0
+    return report(r, print_report, args.json)
 
 
 if __name__ == "__main__":

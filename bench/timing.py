@@ -14,6 +14,13 @@ def percentiles_ms(samples_s: list[float]) -> dict[str, float]:
             "mean": float(a.mean()), "n": int(len(a))}
 
 
+def summarize(samples_s: list[float]) -> dict:
+    """percentiles_ms under the serving benchmarks' keys (their JSON in docs/bench/): n, p50_ms, p90_ms,
+    p99_ms, mean_ms."""
+    q = percentiles_ms(samples_s)
+    return {"n": q["n"], **{f"{k}_ms": q[k] for k in ("p50", "p90", "p99", "mean")}}
+
+
 def interleaved(fns: dict[str, Callable[[], object]], runs: int, warmup: int = 3) -> dict[str, list[float]]:
     """Times each function `runs` times, round-robin, so that machine noise hits every variant alike."""
     for fn in fns.values():

@@ -1,5 +1,6 @@
-"""fp-bench serve and throughput: the serving figures, from flowpolicy.bench.serving (servers in their own
-processes), plus the in-process batched forward pass they are compared with."""
+"""fp-bench throughput: served actions/s against concurrent streams with batching on and off (the
+run of flowpolicy.bench.serving, servers in their own processes), next to the bare batched forward
+pass at the batch size the server realised, and the plain vs optimized forward at batch 32."""
 from __future__ import annotations
 
 import tempfile
@@ -11,29 +12,11 @@ import torch
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxPolicy
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
-from flowpolicy.bench import serving as server_bench
 from flowpolicy.server.models import Payload, ServedModel
 
+from . import serving
 from .nfe import example_inputs, make_policies
 from .timing import interleaved, median_ms, torch_threads
-
-
-def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3) -> dict:
-    """Act over gRPC vs the same call in-process vs a bare gRPC ping-pong of the same payload (asyncio)."""
-    with torch_threads(threads):  # the in-process reference runs with the servers' thread count
-        r = server_bench.run(preset, n_points, threads, requests, 1.0, [], rounds)
-    lat = r["latency"]
-    inproc, grpc, floor = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"]
-    return {
-        "preset": preset, "n_points": n_points, "torch_threads": threads, "request_bytes": r["request_bytes"],
-        "inproc_p50_ms": inproc["p50_ms"], "inproc_p99_ms": inproc["p99_ms"],
-        "grpc_p50_ms": grpc["p50_ms"], "grpc_p99_ms": grpc["p99_ms"],
-        "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],
-        "floor_p50_ms": floor["p50_ms"], "floor_p99_ms": floor["p99_ms"],
-        "overhead_ratio": (grpc["p50_ms"] - inproc["p50_ms"]) / floor["p50_ms"],
-        "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
-        "latency": lat, "load_average": r["load_average"],
-    }
 
 
 def bare_forward(model: ServedModel, batch: int, runs: int = 10) -> float:
@@ -65,10 +48,10 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
             "folded_b32_ms": median_ms(t["folded"]), "optimized_backend": "onnx"}
 
 
-def throughput(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
-               duration_s: float = 6.0, rounds: int = 2, plot: str | None = None) -> dict:
+def run(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
+        duration_s: float = 6.0, rounds: int = 2, plot: str | None = None) -> dict:
     with torch_threads(threads):
-        r = server_bench.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
+        r = serving.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
         with tempfile.TemporaryDirectory() as tmp:
             model = ServedModel.load(make_random_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
                                      device="cpu", max_batch_size=max(streams))
