@@ -4,8 +4,11 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Callable
 
 import torch
+
+from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
 from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
@@ -67,16 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-episodes", type=int, default=1, help="episodes held out for the sample-MSE signal")
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--ckpt-every", type=int, default=500)
-    p.add_argument("--rollout-episodes", type=int, default=0,
-                   help="at each --eval-every point, also run this many simulator episodes of the task with the EMA "
-                        "policy and record the success rate (the paper's top-5 protocol figure; default 0: off)")
-    p.add_argument("--rollout-seed", type=int, default=0, help="environment seed of those episodes (default 0)")
-    p.add_argument("--rollout-max-steps", type=int, help="steps per rollout episode (default: the task family's)")
-    # the choices are sim_worker.train_rollouts.ROLLOUT_LAYOUTS, not imported here because importing
-    # sim_worker picks a GL backend; a test keeps the two equal
-    p.add_argument("--rollout-layouts", choices=["eval", "validation"], default="eval",
-                   help="layout stream of those episodes: eval (default, the paper's protocol) or validation "
-                        "(a stream of its own, for choosing settings without touching the evaluation episodes)")
     p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch intra-op threads")
@@ -85,8 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | None = None,
+         make_on_eval: Callable | None = None) -> int:
+    """fp-train without simulator rollouts; flowpolicy.cli.train passes its larger `parser` and
+    `make_on_eval(args, task, obs_meta, spec) -> on_eval or None` (the rollouts)."""
+    args = (parser or build_parser()).parse_args(argv)
     retain_freed_memory()   # the process is ours: reuse freed activations instead of faulting them in again
     try:
         if args.threads:
@@ -116,24 +112,16 @@ def main(argv: list[str] | None = None) -> int:
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
                          val_episodes=args.val_episodes, device=resolve_device(args.device))
     except (DatasetError, ValueError) as e:
-        print(f"fp-train: error: {e}", file=sys.stderr)
-        return 2
+        return fail("fp-train", str(e))
     task = args.task or data.attrs.get("task", "unknown")
     obs_meta = data.attrs.get("observation", {})
-    on_eval = None
-    if args.rollout_episodes:
-        from flowpolicy.sim_worker.cli_common import user_errors
-        from flowpolicy.sim_worker.train_rollouts import rollout_hook
-        with user_errors("fp-train"):   # unknown task, pipeline mismatch: one line, before training starts
-            on_eval = rollout_hook(task, obs_meta, config.spec, episodes=args.rollout_episodes,
-                                   seed=args.rollout_seed, max_steps=args.rollout_max_steps,
-                                   layouts=args.rollout_layouts)
+    on_eval = make_on_eval(args, task, obs_meta, config.spec) if make_on_eval else None
     try:
         result = train(data, config, tc, args.out, task=task, obs_meta=obs_meta, resume=args.resume,
                        progress=not args.no_progress, on_eval=on_eval)
     except KeyboardInterrupt:
-        print(f"fp-train: interrupted; resume with the same command plus --resume", file=sys.stderr)
-        return 130
+        print("fp-train: interrupted; resume with the same command plus --resume", file=sys.stderr)
+        return INTERRUPTED
     val = f"{result.val_mse:.4g}" if result.val_mse is not None and not math.isnan(result.val_mse) else "n/a"
     print(f"fp-train: {task} {args.method} preset={args.preset} steps={result.steps} "
           f"time={result.seconds:.0f}s ({result.steps / max(result.seconds, 1e-9):.2f} steps/s) "

@@ -24,6 +24,7 @@ from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions
 from flowpolicy.server.models import BACKENDS
+from flowpolicy.user_errors import fail
 
 log = logging.getLogger("fp-serve")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
@@ -231,8 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         models = load_models(args.ckpt, args.device, args.max_batch_size, args.backend)
         asyncio.run(serve(models, opts, args))
     except (UsageError, TokenFileError, ServeError) as e:
-        print(f"fp-serve: error: {e}", file=sys.stderr)
-        return 2
+        return fail("fp-serve", str(e))
     return 0
 
 

@@ -24,7 +24,8 @@ import time
 # grpc is first imported (a user's own setting wins).
 os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "0")
 
-from flowpolicy.sim_worker.cli_common import add_obs_args, fail, obs_overrides, user_errors  # noqa: E402
+from flowpolicy.sim_worker.cli_common import add_obs_args, obs_overrides  # noqa: E402
+from flowpolicy.user_errors import fail, user_errors  # noqa: E402
 
 PROG = "sim_worker"
 
@@ -219,7 +220,6 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.json, "w") as f:
                 json.dump(summary, f, indent=2)
         return 0
-    return 1
 
 
 if __name__ == "__main__":

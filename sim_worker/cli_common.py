@@ -1,10 +1,8 @@
-"""Pieces the sim_worker command lines share: observation flags, one-line user errors."""
+"""What the sim_worker command lines share: the observation pipeline flags."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import sys
 
 from flowpolicy.sim_worker.observation import ObsConfig
 
@@ -40,42 +38,3 @@ def obs_overrides(args) -> dict:
 def obs_config_from_args(args, task, base: ObsConfig | None = None) -> ObsConfig:
     """The task defaults (or ``base``) with whatever observation flags the user gave."""
     return (base or ObsConfig.for_task(task)).with_overrides(**obs_overrides(args))
-
-
-def fail(prog: str, message: str, code: int = 1) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
-
-
-# Errors a user can cause, by module: looked up only in modules already imported (an error class
-# cannot have been raised by a module nobody imported), so a CLI never imports torch just for this.
-_USER_ERRORS = {
-    "flowpolicy.sim_worker.tasks": ("TaskError",),
-    "flowpolicy.sim_worker.gl": ("GLUnavailableError",),
-    "flowpolicy.sim_worker.camera": ("CameraError",),
-    "flowpolicy.policy.dataset": ("DatasetError",),
-    "flowpolicy.policy.checkpoint": ("CheckpointError",),
-    "flowpolicy.client.errors": ("PolicyError",),
-    "flowpolicy.sim_worker.runner": ("PolicyOutputError",),
-}
-
-
-def _user_error_types() -> tuple[type, ...]:
-    types: list[type] = [FileNotFoundError, IsADirectoryError, PermissionError, ValueError]
-    for module, names in _USER_ERRORS.items():
-        mod = sys.modules.get(module)
-        types += [getattr(mod, n) for n in names if mod is not None and hasattr(mod, n)]
-    return tuple(types)
-
-
-@contextlib.contextmanager
-def user_errors(prog: str):
-    """Errors a user can cause become one line on stderr and exit status 1; Ctrl-C exits 130."""
-    try:
-        yield
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        raise SystemExit(130) from None
-    except _user_error_types() as e:
-        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise SystemExit(fail(prog, text)) from None

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from flowpolicy.sim_worker.cli_common import add_obs_args, fail, obs_config_from_args, user_errors
+from flowpolicy.sim_worker.cli_common import add_obs_args, obs_config_from_args
+from flowpolicy.user_errors import fail, user_errors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{state}kept {r.kept}/{r.tried} episodes (mean length {r.mean_length:.1f} steps) -> {r.out}")
         if r.interrupted:
             return 130
-        return 0 if r.kept == args.episodes else 2
-    return 1
+        return 0 if r.kept == args.episodes else 1  # the run fell short; not a usage error
 
 
 if __name__ == "__main__":

@@ -13,7 +13,8 @@ import argparse
 import json
 import sys
 
-from flowpolicy.sim_worker.cli_common import add_obs_args, fail, user_errors
+from flowpolicy.sim_worker.cli_common import add_obs_args
+from flowpolicy.user_errors import fail, user_errors
 from flowpolicy.sim_worker.seeding import STREAMS
 from flowpolicy.v1.spec import ModelSpec
 
@@ -112,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.json, "w") as f:
                 json.dump(summary, f, indent=2)
         return 0
-    return 1
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from flowpolicy.sim_worker.cli_common import user_errors
+from flowpolicy.user_errors import user_errors
 
 DEFAULT_TASKS = "door-open,assembly,button-press-wall,drawer-open,hammer"
 
@@ -52,7 +52,6 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.json, "w") as f:
                 json.dump(out, f, indent=2)
         return 0
-    return 1
 
 
 if __name__ == "__main__":

@@ -115,21 +115,21 @@ def test_bad_datasets_get_one_clear_line(tmp_path, capsys):
     with pytest.raises((DatasetError, DatasetCheckError), match="data/img has 15 frames"):
         validate(short)
     os.makedirs(tmp_path / "empty.zarr")
-    assert _exit_code(collect_main, ["--check", str(tmp_path / "empty.zarr")]) == 1
+    assert _exit_code(collect_main, ["--check", str(tmp_path / "empty.zarr")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("fp-collect: error: ") and "\n" not in err
     argv = ["--import-dp3", str(src), "--task", "adroit-door", "--out", str(tmp_path / "o")]
-    assert _exit_code(collect_main, argv) == 1
+    assert _exit_code(collect_main, argv) == 2
     assert "uses 28" in capsys.readouterr().err
 
 
 def test_cli_errors(tmp_path, capsys):
-    assert _exit_code(collect_main, ["--task", "drawer", "--out", str(tmp_path / "x.zarr")]) == 1
+    assert _exit_code(collect_main, ["--task", "drawer", "--out", str(tmp_path / "x.zarr")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "fp-collect: error: unknown task 'drawer'; did you mean: drawer-close, drawer-open"
-    assert _exit_code(collect_main, ["--task", "adroit-pen", "--out", str(tmp_path / "p.zarr")]) == 1
+    assert _exit_code(collect_main, ["--task", "adroit-pen", "--out", str(tmp_path / "p.zarr")]) == 2
     assert "import a DP3-format dataset" in capsys.readouterr().err
-    assert _exit_code(collect_main, ["--task", "reach", "--out", str(tmp_path / "r.zarr"), "--crop", "1,2"]) == 1
+    assert _exit_code(collect_main, ["--task", "reach", "--out", str(tmp_path / "r.zarr"), "--crop", "1,2"]) == 2
     assert "--crop needs 6" in capsys.readouterr().err
 
 

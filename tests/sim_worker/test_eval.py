@@ -66,16 +66,16 @@ def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys
     assert _exit_code(["--ckpt", ckpt, "--episodes", "1", "--max-steps", "3", "--json", str(out), "--no-progress"]) == 0
     assert json.loads(out.read_text())["observation"]["image_size"] == 84
     capsys.readouterr()
-    assert _exit_code(["--ckpt", ckpt, "--image-size", "128", "--episodes", "1"]) == 1
+    assert _exit_code(["--ckpt", ckpt, "--image-size", "128", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("fp-eval: error: model 'door84' does not fit this pipeline: image_size: pipeline 128")
     assert "\n" not in err
-    assert _exit_code(["--ckpt", ckpt, "--task", "drawer-open", "--episodes", "1"]) == 1
+    assert _exit_code(["--ckpt", ckpt, "--task", "drawer-open", "--episodes", "1"]) == 2
     assert "task: running drawer-open, model trained on door-open" in capsys.readouterr().err
     assert _exit_code(["--ckpt", ckpt, "--task", "drawer-open", "--allow-mismatch", "--episodes", "1",
                        "--max-steps", "3", "--no-progress"]) == 0
     assert "warning: task" in capsys.readouterr().err
-    assert _exit_code(["--ckpt", ckpt, "--task", "adroit-door", "--allow-mismatch", "--episodes", "1"]) == 1
+    assert _exit_code(["--ckpt", ckpt, "--task", "adroit-door", "--allow-mismatch", "--episodes", "1"]) == 2
     assert "state_dim: adroit-door gives 24, model takes 9" in capsys.readouterr().err
 
 
@@ -86,7 +86,7 @@ def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys
 def test_fp_eval_errors_are_one_line(tiny_checkpoint, argv, message, capsys):
     if argv[0] != "--ckpt":
         argv = ["--ckpt", tiny_checkpoint] + argv
-    assert _exit_code(argv) == 1
+    assert _exit_code(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(message) and "\n" not in err
 
@@ -95,7 +95,7 @@ def test_fp_eval_errors_are_one_line(tiny_checkpoint, argv, message, capsys):
 def test_collect_train_evaluate(tmp_path):
     """fp-collect -> fp-train -> fp-eval: the pipeline settings travel from the dataset through the
     checkpoint's obs_meta back into the evaluation pipeline."""
-    from flowpolicy.policy.train_cli import main as train_main
+    from flowpolicy.cli.train import main as train_main
     from flowpolicy.sim_worker.collect_cli import main as collect_main
 
     data, ckpt, out = tmp_path / "bpw.zarr", tmp_path / "bpw.pt", tmp_path / "e.json"

@@ -50,7 +50,7 @@ def test_mujoco_imported_first_gives_one_clear_line(tmp_path):
             "from flowpolicy.sim_worker.collect_cli import main\n"
             f"sys.exit(main(['--task', 'reach', '--episodes', '1', '--out', {str(tmp_path / 'x.zarr')!r}]))\n")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1
+    assert r.returncode == 2
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("fp-collect: error: mujoco was imported before") and "MUJOCO_GL=egl" in last
     assert "Traceback" not in r.stderr

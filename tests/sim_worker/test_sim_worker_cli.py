@@ -69,11 +69,11 @@ def test_workers_share_the_episodes_with_the_same_layouts(server, tmp_path):
 
 
 def test_spec_mismatch_is_refused_before_the_first_step(server, capsys):
-    assert _exit_code(["--task", "door-open", "--server", server, "--n-points", "128", "--episodes", "1"]) == 1
+    assert _exit_code(["--task", "door-open", "--server", server, "--n-points", "128", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == ("sim_worker: error: model 'door-open' does not fit this pipeline: n_points: pipeline 128, "
                    "model takes 64 (--allow-mismatch to run anyway)")
-    assert _exit_code(["--task", "door-open", "--server", server, "--model", "nope", "--episodes", "1"]) == 1
+    assert _exit_code(["--task", "door-open", "--server", server, "--model", "nope", "--episodes", "1"]) == 2
     assert capsys.readouterr().err.strip().startswith("sim_worker: error: NOT_FOUND")
 
 
@@ -81,7 +81,7 @@ def test_dead_server_is_one_line_and_exit_1(capsys):
     with socket.socket() as sock:           # a port nothing listens on
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    assert _exit_code(["--task", "door-open", "--server", f"127.0.0.1:{port}", "--timeout", "1", "--episodes", "1"]) == 1
+    assert _exit_code(["--task", "door-open", "--server", f"127.0.0.1:{port}", "--timeout", "1", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("sim_worker: error: UNAVAILABLE: cannot reach policy server")
 
@@ -91,7 +91,7 @@ def test_console_script_exit_status(tmp_path):
     env = dict(os.environ)
     r = subprocess.run([sys.executable, "-m", "flowpolicy.sim_worker.cli", "--task", "nope", "--server", "127.0.0.1:1"],
                        capture_output=True, text=True, env=env, timeout=120)
-    assert r.returncode == 1 and r.stderr.strip().startswith("sim_worker: error: unknown task 'nope'")
+    assert r.returncode == 2 and r.stderr.strip().startswith("sim_worker: error: unknown task 'nope'")
 
 
 def _free_port() -> int:

@@ -1,22 +1,12 @@
 """fp-train --rollout-episodes: simulator evaluations of the policy being trained (the top-5 protocol)."""
 
-import json
-
 import pytest
-import torch
 
-from flowpolicy.policy import train_cli
 from flowpolicy.policy.checkpoint import load_checkpoint
 from flowpolicy.policy.config import PolicySpec
 from flowpolicy.sim_worker.local_policy import LocalPolicy
 from flowpolicy.sim_worker.runner import run_episodes
-from flowpolicy.sim_worker.train_rollouts import ROLLOUT_LAYOUTS, rollout_hook, top_k_mean
-from tests.helpers import make_toy_dataset
-
-
-def test_fp_train_offers_exactly_the_rollout_layout_streams():
-    action = next(a for a in train_cli.build_parser()._actions if a.dest == "rollout_layouts")
-    assert tuple(action.choices) == ROLLOUT_LAYOUTS and action.default in ROLLOUT_LAYOUTS
+from flowpolicy.sim_worker.train_rollouts import rollout_hook, top_k_mean
 
 
 def test_top_k_mean_takes_the_best_k_recorded_rates():
@@ -55,49 +45,3 @@ def test_the_hook_refuses_a_policy_that_does_not_fit_the_task(tiny_checkpoint):
         rollout_hook("door-open", ck.obs_meta, PolicySpec(n_points=64, state_dim=7, action_dim=4), episodes=1)
     with pytest.raises(ValueError, match="episodes"):
         rollout_hook("door-open", ck.obs_meta, ck.spec, episodes=0)
-
-
-def test_fp_train_records_rollout_success_and_keeps_it_out_of_the_training_time(tmp_path, monkeypatch):
-    data = make_toy_dataset(tmp_path / "toy.zarr", episodes=3, length=20, n_points=32, task="door-open")
-    out = tmp_path / "m.pt"
-    # A fake clock: every reading advances 1 ms, and a rollout takes 1000 s of it.
-    import flowpolicy.sim_worker.train_rollouts as tr
-    import flowpolicy.policy.train as train_mod
-    clock = {"now": 0.0}
-
-    def perf_counter():
-        clock["now"] += 1e-3
-        return clock["now"]
-
-    real_hook = tr.rollout_hook
-
-    def slow_hook(*a, **k):
-        hook = real_hook(*a, **k)
-
-        def timed(step, policy):
-            clock["now"] += 1000.0
-            return hook(step, policy)
-        return timed
-
-    monkeypatch.setattr(train_mod.time, "perf_counter", perf_counter)
-    monkeypatch.setattr(tr, "rollout_hook", slow_hook)
-    rc = train_cli.main(["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps", "4",
-                         "--batch-size", "8", "--eval-every", "2", "--rollout-episodes", "1", "--no-progress"])
-    assert rc == 0
-    st = torch.load(out.with_name(out.name + ".state"), weights_only=True)
-    hist = json.loads(st["history"])
-    assert [r["step"] for r in hist] == [2, 4]
-    assert all(r["success"] in (0.0, 1.0) for r in hist)          # one real episode each
-    assert load_checkpoint(out).provenance["train_seconds"] < 1000
-
-
-def test_fp_train_refuses_rollouts_of_an_unknown_task_before_training(tmp_path, capsys):
-    data = make_toy_dataset(tmp_path / "toy.zarr", episodes=2, length=10, n_points=32, task="no-such-task")
-    out = tmp_path / "m.pt"
-    with pytest.raises(SystemExit) as e:
-        train_cli.main(["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps", "2",
-                        "--rollout-episodes", "1", "--no-progress"])
-    assert e.value.code != 0
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("fp-train: ") and "no-such-task" in err and len(err.splitlines()) == 1
-    assert not out.exists()
