@@ -10,6 +10,8 @@ import time
 
 import torch
 
+from flowpolicy.user_errors import fail
+
 
 def _write(result: dict, path: str | None) -> None:
     text = json.dumps(result, indent=2, sort_keys=True)
@@ -113,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2) -> dict:
-    from . import backends, nfe, pipeline, serving, throughput, train_speed
+    from . import backends, nfe, obs_pipeline, serving, throughput, train_speed
     preset = preset or ("cpu-small" if quick else "paper")
     q = quick
     return {
@@ -123,7 +125,7 @@ def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2)
         "serve": serving.serve(preset, 512, threads, 60 if q else 300, 2 if q else 3),
         "throughput": throughput.run(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
                                      1 if q else 2, plot),
-        "pipeline": pipeline.run(steps=30 if q else 200),
+        "pipeline": obs_pipeline.run(steps=30 if q else 200),
         "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20),
     }
 
@@ -151,8 +153,7 @@ def _main(argv: list[str] | None) -> int:
         torch.set_num_threads(args.threads)
     wants_cuda = getattr(args, "device", "cpu") == "cuda" or args.cmd == "gpu"
     if wants_cuda and not torch.cuda.is_available():
-        print("fp-bench: error: CUDA requested but no CUDA device is available", file=sys.stderr)
-        return 2
+        return fail("fp-bench", "CUDA requested but no CUDA device is available")
     if args.cmd == "nfe":
         from . import nfe
         presets = args.preset.split(",")
@@ -180,8 +181,8 @@ def _main(argv: list[str] | None) -> int:
                               args.in_flight, args.duration, args.budget_ms, args.short_fraction, args.rounds,
                               server_args=("--max-queue", str(args.max_queue)) if args.max_queue else ())
     elif args.cmd == "pipeline":
-        from . import pipeline
-        result = pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)
+        from . import obs_pipeline
+        result = obs_pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)
     elif args.cmd == "all":
         result = run_all(args.quick, args.preset, args.plot, args.server_threads)
     elif args.cmd == "train":

@@ -1,9 +1,10 @@
 """Cost of one observation step, stage by stage: env step, depth render, back-projection, crop, FPS.
 
-    python -m flowpolicy.sim_worker.obs_bench --task button-press-wall --sizes 84,128 --steps 200
+    python -m flowpolicy.bench.obs_pipeline --task button-press-wall --sizes 84,128 --steps 200
 
 The env is driven by its scripted expert (Metaworld) or random actions (Adroit) so the scene changes
 as in a real episode. Reports medians over the steps (after 10 warm-up steps) and optionally JSON.
+`fp-bench pipeline` is `run()`: the same at 84x84 and 128x128, in fp-bench's JSON.
 """
 
 from __future__ import annotations
@@ -12,13 +13,17 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from flowpolicy.sim_worker.cli_common import user_errors
+from flowpolicy.user_errors import user_errors
+
+PROG = "python -m flowpolicy.bench.obs_pipeline"
 
 
-def bench(task: str, size: int, steps: int, n_points: int | None = None, seed: int = 0) -> dict:
+def measure(task: str, size: int, steps: int, n_points: int | None = None, seed: int = 0) -> dict:
+    """Per-stage medians (ms) of `steps` observation steps at size x size."""
     from flowpolicy.sim_worker.envs import make_env
     from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 
@@ -53,28 +58,38 @@ def bench(task: str, size: int, steps: int, n_points: int | None = None, seed: i
             "median_ms": med, "median_points_after_crop": int(np.median(kept[10:]))}
 
 
+def run(task: str = "button-press-wall", sizes=(84, 128), steps: int = 200) -> dict:
+    """fp-bench pipeline: {"task", "<size>": {"<stage>_ms", "total_ms", "points_after_crop", ...}}."""
+    out: dict = {"task": task}
+    for size in sizes:
+        r = measure(task, size, steps)
+        m = r["median_ms"]
+        out[str(size)] = {**{f"{k}_ms": v for k, v in m.items() if k != "total"}, "total_ms": m["total"],
+                          "points_after_crop": r["median_points_after_crop"], "n_points": r["n_points"],
+                          "steps": r["steps"]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="obs_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="button-press-wall")
     p.add_argument("--sizes", default="84,128")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--n-points", type=int)
     p.add_argument("--json")
     args = p.parse_args(argv)
-    with user_errors("obs_bench"):
-        out = []
+    out = []
+    with user_errors(PROG):  # an unknown task or missing GL: one line, no traceback
         for size in [int(s) for s in args.sizes.split(",")]:
-            r = bench(args.task, size, args.steps, args.n_points)
+            r = measure(args.task, size, args.steps, args.n_points)
             m = r["median_ms"]
             print(f"{r['task']} {size}x{size} -> {r['n_points']} points ({r['median_points_after_crop']} after crop), "
                   f"median over {r['steps']} steps: step {m['step']} + render {m['render']} + cloud {m['cloud']} "
                   f"+ crop {m['crop']} + fps {m['fps']} = {m['total']} ms", flush=True)
             out.append(r)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(out, f, indent=2)
-        return 0
-    return 1
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
