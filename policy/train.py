@@ -21,7 +21,7 @@ from .config import PolicyConfig
 from .dataset import ReplayData
 from .ema import EMA
 from .policy import Policy
-from .sampler import window_indices
+from .windows import window_indices
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from flowpolicy.user_errors import INTERRUPTED, fail
 from .allocator import retain_freed_memory
 from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
-from .sampler import window_indices
+from .windows import window_indices
 from .train import TrainConfig, split_episodes, train
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
-from flowpolicy.sim_worker.seeding import STREAMS, layout_seed
+from flowpolicy.sim_worker.seeding import LAYOUTS, layout_seed
 from flowpolicy.sim_worker.tasks import resolve_task
 
 
@@ -102,7 +102,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs: Ob
         "action": "executed action: the expert's output clipped to [-1, 1]",
         "state": "hand xyz + rightEndEffector xyz + leftEndEffector xyz (9)",
         "max_steps": steps, "min_success_steps": min_success_steps,
-        "layouts": {"stream": "demo", "stream_id": STREAMS["demo"],
+        "layouts": {"stream": "demo", "stream_id": LAYOUTS["demo"],
                     "rule": "layout_seed = SeedSequence([stream_id, seed, index]).generate_state(1)[0] >> 1"},
         "versions": package_versions(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

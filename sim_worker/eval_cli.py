@@ -15,10 +15,9 @@ import sys
 
 from flowpolicy.sim_worker.cli_common import add_obs_args
 from flowpolicy.user_errors import fail, user_errors
-from flowpolicy.sim_worker.seeding import STREAMS
+from flowpolicy.sim_worker.seeding import LAYOUTS
 from flowpolicy.v1.spec import ModelSpec
 
-LAYOUT_STREAMS = sorted(STREAMS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch intra-op threads (default 1: rendering and inference alternate in this process, "
                         "and spinning OpenMP threads on a busy CPU cost more than they give for small nets)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the sampler's noise (default 0)")
-    p.add_argument("--layouts", choices=LAYOUT_STREAMS, default="eval",
+    p.add_argument("--layouts", choices=sorted(LAYOUTS), default="eval",
                    help="layout stream: eval (default; what results report), validation (for choosing settings), "
                         "demo (the training layouts)")
     p.add_argument("--demo-layouts", dest="layouts", action="store_const", const="demo", help="same as --layouts demo")
@@ -105,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.history == "per-call":
             policy = PerCallHistory(policy)
         summary = run_episodes(task, policy, seeds=seeds, episodes=args.episodes, obs=cfg,
-                               purpose=args.layouts, max_steps=args.max_steps,
+                               layouts=args.layouts, max_steps=args.max_steps,
                                stop_on_success=not args.full_episodes, record=args.record,
                                record_episodes=args.record_episodes, progress=not args.no_progress)
         print_summary(summary)

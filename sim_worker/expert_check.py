@@ -17,17 +17,17 @@ from flowpolicy.user_errors import user_errors
 DEFAULT_TASKS = "door-open,assembly,button-press-wall,drawer-open,hammer"
 
 
-def check(task: str, episodes: int, seed: int, purpose: str = "eval", max_steps: int | None = None) -> dict:
+def check(task: str, episodes: int, seed: int, layouts: str = "eval", max_steps: int | None = None) -> dict:
     from flowpolicy.sim_worker.baselines import ExpertPolicy
     from flowpolicy.sim_worker.runner import EpisodeRunner, summarize
 
     runner = EpisodeRunner(task, max_steps=max_steps)
     try:
         policy = ExpertPolicy(runner.env)
-        results = [runner.run_episode(policy, seed, i, purpose=purpose) for i in range(episodes)]
+        results = [runner.run_episode(policy, seed, i, layouts=layouts) for i in range(episodes)]
     finally:
         runner.close()
-    return summarize(runner, results, policy, seeds=[seed], purpose=purpose, record=None)
+    return summarize(runner, results, policy, seeds=[seed], layouts=layouts, record=None)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -85,8 +85,8 @@ class EpisodeRunner:
             raise PolicyOutputError("policy returned non-finite actions")
         return a
 
-    def run_episode(self, policy, seed: int, episode: int, *, purpose: str = "eval", recorder=None) -> EpisodeResult:
-        ls = layout_seed(seed, episode, purpose)
+    def run_episode(self, policy, seed: int, episode: int, *, layouts: str = "eval", recorder=None) -> EpisodeResult:
+        ls = layout_seed(seed, episode, layouts)
         t_start = time.perf_counter()
         self.env.reset(ls)
         policy.reset()
@@ -134,7 +134,7 @@ class EpisodeRunner:
 
 
 def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, obs: ObsConfig | None = None,
-                 purpose: str = "eval", max_steps: int | None = None, stop_on_success: bool = True,
+                 layouts: str = "eval", max_steps: int | None = None, stop_on_success: bool = True,
                  record: str | None = None, record_episodes: int = 1, progress: bool = False,
                  episode_ids: list[tuple[int, int]] | None = None, raw: bool = False) -> dict:
     """Run ``episodes`` episodes per seed (or exactly ``episode_ids`` [(seed, i), ...]); JSON-ready summary."""
@@ -156,7 +156,7 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
     try:
         for n, (s, i) in enumerate(ids):
             rec = recorder if recorder is not None and n < record_episodes else None
-            results.append(runner.run_episode(policy, s, i, purpose=purpose, recorder=rec))
+            results.append(runner.run_episode(policy, s, i, layouts=layouts, recorder=rec))
             if bar:
                 bar.update(1)
                 bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
@@ -166,11 +166,11 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
         if recorder is not None:
             recorder.close()
         runner.close()
-    return summarize(runner, results, policy, seeds=sorted({s for s, _ in ids}), purpose=purpose, record=record,
+    return summarize(runner, results, policy, seeds=sorted({s for s, _ in ids}), layouts=layouts, record=record,
                      raw=raw)
 
 
-def summarize(runner: EpisodeRunner, results: list[EpisodeResult], policy, *, seeds, purpose, record,
+def summarize(runner: EpisodeRunner, results: list[EpisodeResult], policy, *, seeds, layouts, record,
               raw: bool = False) -> dict:
     """The JSON summary; ``raw`` adds the per-call latencies (to merge the summaries of several workers)."""
     n = len(results)
@@ -183,7 +183,7 @@ def summarize(runner: EpisodeRunner, results: list[EpisodeResult], policy, *, se
         "task": runner.task.name,
         "env_id": runner.task.env_id,
         "seeds": list(seeds),
-        "layout_stream": purpose,
+        "layout_stream": layouts,
         "success_rate": (sum(r.success for r in results) / n) if n else 0.0,
         "n_episodes": n,
         "per_seed_success_rate": per_seed,

@@ -1,7 +1,7 @@
 """Layout seeds: which object/goal layout an episode gets, as a function of (seed, episode) only.
 
 Demo collection, validation and evaluation draw from separate streams: evaluation never replays the
-layouts the demonstrations were recorded on (unless asked to, with purpose="demo"), and settings can be
+layouts the demonstrations were recorded on (unless asked to, with layouts="demo"), and settings can be
 chosen on validation layouts (fp-train --rollout-layouts validation) without ever looking at the
 evaluation episodes that the results table reports. The seed of episode i
 under run seed s is SeedSequence([stream, s, i]) reduced to a 31-bit integer: any two runs with the
@@ -12,16 +12,16 @@ from __future__ import annotations
 
 import numpy as np
 
-STREAMS = {"demo": 0xDE3D, "eval": 0xE7A1, "validation": 0x7A11}
+LAYOUTS = {"demo": 0xDE3D, "eval": 0xE7A1, "validation": 0x7A11}
 
 
-def layout_seed(seed: int, episode: int, purpose: str = "eval") -> int:
+def layout_seed(seed: int, episode: int, layouts: str = "eval") -> int:
     """Environment seed for episode ``episode`` of a run seeded ``seed``: int in [0, 2**31)."""
-    if purpose not in STREAMS:
-        raise ValueError(f"purpose must be one of {sorted(STREAMS)}, got {purpose!r}")
+    if layouts not in LAYOUTS:
+        raise ValueError(f"layouts must be one of {sorted(LAYOUTS)}, got {layouts!r}")
     if seed < 0 or episode < 0:
         raise ValueError(f"seed and episode must be >= 0, got {seed}, {episode}")
-    state = np.random.SeedSequence([STREAMS[purpose], int(seed), int(episode)]).generate_state(1, np.uint32)
+    state = np.random.SeedSequence([LAYOUTS[layouts], int(seed), int(episode)]).generate_state(1, np.uint32)
     return int(state[0] >> 1)
 
 

@@ -54,7 +54,7 @@ def rollout_hook(task_name: str, obs_meta: dict, spec, *, episodes: int, seed: i
         ckpt = Checkpoint(policy=policy, config=policy.config, task=task.name, obs_meta=obs_meta, name=f"step-{step}")
         device = str(next(policy.parameters()).device)
         summary = run_episodes(task, LocalPolicy(ckpt, device=device, noise_seed=noise_seed), seeds=[seed],
-                               episodes=episodes, obs=cfg, max_steps=max_steps, purpose=layouts)
+                               episodes=episodes, obs=cfg, max_steps=max_steps, layouts=layouts)
         return {"success": summary["success_rate"]}
 
     return on_eval

@@ -4,7 +4,7 @@ import zarr
 
 from flowpolicy.policy.config import PolicySpec
 from flowpolicy.policy.dataset import DatasetError, DatasetWriter, read_dataset
-from flowpolicy.policy.sampler import window_indices
+from flowpolicy.policy.windows import window_indices
 
 
 def _episode(rng, length, n=16):

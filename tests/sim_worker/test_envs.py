@@ -64,7 +64,7 @@ def test_validation_layouts_are_neither_demo_nor_evaluation_layouts():
     evals = {layout_seed(s, i, "eval") for s in (0, 1, 2) for i in range(20)}
     val = {layout_seed(s, i, "validation") for s in (0, 1) for i in range(20)}
     assert len(val) == 40 and not val & demo and not val & evals
-    with pytest.raises(ValueError, match="purpose must be one of"):
+    with pytest.raises(ValueError, match="layouts must be one of"):
         layout_seed(0, 0, "test")
 
 

@@ -33,8 +33,8 @@ def test_validation_rollouts_run_the_validation_stream(tiny_checkpoint, monkeypa
     ck = load_checkpoint(tiny_checkpoint)
     got = rollout_hook("door-open", ck.obs_meta, ck.spec, episodes=1, max_steps=6, layouts="validation")(3, ck.policy)
     ref = run_episodes("door-open", LocalPolicy(tiny_checkpoint), seeds=[0], episodes=1, max_steps=6,
-                       purpose="validation")
-    assert calls[0]["purpose"] == "validation" and got == {"success": ref["success_rate"]}
+                       layouts="validation")
+    assert calls[0]["layouts"] == "validation" and got == {"success": ref["success_rate"]}
     with pytest.raises(ValueError, match="rollout layouts"):
         rollout_hook("door-open", ck.obs_meta, ck.spec, episodes=1, layouts="demo")
 
