@@ -21,7 +21,7 @@ import time
 
 import grpc
 
-from flowpolicy.client.protocol import build_request
+from flowpolicy.client.messages import build_request
 from flowpolicy.v1 import policy_pb2 as pb
 
 METHOD = "/flowpolicy.bench.PingPong/Exchange"

@@ -9,7 +9,7 @@
 from flowpolicy.client.aio import AsyncPolicyClient, AsyncPolicySession
 from flowpolicy.client.chunks import ActionChunkQueue
 from flowpolicy.client.errors import PolicyError, ServerUnavailable
-from flowpolicy.client.protocol import Timings
+from flowpolicy.client.session import Timings
 from flowpolicy.client.sync import PolicyClient, PolicySession
 from flowpolicy.v1.spec import ModelSpec
 

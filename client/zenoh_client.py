@@ -9,7 +9,8 @@
 Key expressions and payloads: flowpolicy.v1.zenoh_keys. A session id replaces the gRPC stream:
 the server keeps one observation history per id and frees it on close, or after a while without
 requests. The client waits (within its timeout) for the server's queryables to appear, so it may
-start before the server and finds a restarted one by itself.
+start before the server and finds a restarted one by itself. What a session sends, checks and
+retries is flowpolicy.client.session's; this module moves its requests as zenoh queries.
 """
 
 from __future__ import annotations
@@ -20,18 +21,16 @@ import time
 import uuid
 from collections.abc import Sequence
 
-import numpy as np
 import zenoh
 from google.protobuf.message import DecodeError
 
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, code_name
+from flowpolicy.client.messages import model_spec
+from flowpolicy.client.session import ANSWER_MARGIN_S, RETRY_CODES, BlockingSession, Pause, Retry, Send, Step
+from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1.spec import ModelSpec
-from flowpolicy.client.protocol import (
-    model_spec,
-    RETRY_CODES, BlockingSessionCalls, RequestIds, Timings, backoff_s, build_request, parse_response)
 from flowpolicy.v1.zenoh_keys import (
     CLOSE_PARAM, SCHEME, SESSION_PARAM, act_key, encoding, info_key, parse_target, zenoh_config, zenoh_error_line)
-from flowpolicy.v1 import policy_pb2 as pb
 
 log = logging.getLogger(__name__)
 
@@ -149,70 +148,51 @@ class ZenohPolicyClient:
         self.close()
 
 
-class ZenohPolicySession(BlockingSessionCalls):
-    """One episode session (its id keys the history on the server). One act() at a time."""
+class ZenohPolicySession(BlockingSession):
+    """One episode session (its id keys the history on the server). One act() at a time.
+    A query has no stream to reopen: a failed request goes again, with backoff, within its timeout."""
 
     def __init__(self, client: ZenohPolicyClient, model: str):
+        super().__init__(client.target, model, client.timeout_s,
+                         Retry(client.max_reconnects, *client.backoff, lost_codes=RETRY_CODES, within_timeout=True))
         self.client = client
-        self.model = model
         self.session_id = uuid.uuid4().hex
-        self.history_restarted = False
-        self.last_timings: Timings | None = None
-        self.last_model_version: str | None = None
-        self.reconnects = 0  # times the server started a history this session did not ask for
         self._key = act_key(model)
         self._params = f"{SESSION_PARAM}={self.session_id}"
-        self._ids = RequestIds()
-        self._reset = True
-        self._open = False  # the server may hold a history for session_id
 
-    def reset(self) -> None:
-        self._reset = True
+    @property
+    def reconnects(self) -> int:
+        """Times the server started a history this session did not ask for (it expired it, or restarted)."""
+        return self.history_restarts
 
-    def _send(self, points: np.ndarray, agent_pos: np.ndarray, noise_seed: int | None, timeout_s: float | None,
-              observe_only: bool) -> np.ndarray:
-        timeout = self.client.timeout_s if timeout_s is None else timeout_s
-        rid = self._ids.next()
-        req = build_request(rid, self.model, points, agent_pos, reset=self._reset, timeout_s=timeout,
-                            noise_seed=noise_seed, observe_only=observe_only)
-        payload = req.SerializeToString()
-        deadline = time.monotonic() + timeout
-        attempt = 0
-        while True:
-            try:
-                self.client.wait_route(self.model, self._key, deadline)
-                sent = time.monotonic()
-                # The server answers DEADLINE_EXCEEDED itself; the margin lets that answer arrive.
-                replies = self.client.query(self._key, parameters=self._params, payload=payload,
-                                            message="ActRequest", timeout_s=max(0.0, deadline - sent) + 1.0)
-                if not replies:  # the server went away between the route check and the query
-                    raise ServerUnavailable(f"no policy server answered {self._key} on {self.client.target}")
-                resp = _parse(replies[0], pb.ActResponse)
-                actions, self.last_timings = parse_response(resp, rid, sent)
-            except PolicyError as e:
-                pause = backoff_s(attempt, *self.client.backoff)
-                if (e.code not in RETRY_CODES or attempt >= self.client.max_reconnects
-                        or time.monotonic() + pause >= deadline):
-                    raise
-                time.sleep(pause)
-                attempt += 1
-                continue
-            self.last_model_version = resp.model_version
-            # A fresh history this session did not ask for: the server expired it, or restarted.
-            self.history_restarted = resp.history_reset and not req.reset
-            if self.history_restarted:
-                self.reconnects += 1
-                log.warning("zenoh session to %s: the server started a new observation history", self.client.target)
-            self._reset = False
-            self._open = True
-            return actions
+    def _perform(self, step: Step):
+        if isinstance(step, Send):
+            return self._query(step)
+        if isinstance(step, Pause):
+            time.sleep(step.seconds)
+        return None  # DROP_STREAM: a query has no stream to drop
+
+    def _query(self, step: Send):
+        """-> (the ActResponse, or the PolicyError of an error reply or a missing route; sent_at)."""
+        sent = time.monotonic()
+        deadline = sent + step.time_left_s
+        try:
+            self.client.wait_route(self.model, self._key, deadline)
+            sent = time.monotonic()
+            replies = self.client.query(self._key, parameters=self._params, payload=step.request.SerializeToString(),
+                                        message="ActRequest", timeout_s=max(0.0, deadline - sent) + ANSWER_MARGIN_S)
+            if not replies:  # the server went away between the route check and the query
+                raise ServerUnavailable(f"no policy server answered {self._key} on {self.client.target}")
+            return _parse(replies[0], pb.ActResponse), sent
+        except PolicyError as e:
+            return e, sent
 
     def close(self) -> None:
         """Tell the server to free this session's history (fire and forget). As with a gRPC
         session, a later act() starts over: a new session id and a new history."""
-        if not self._open:
+        if not self.history_open:
             return
-        self._open = False
+        self.history_open = False
         try:
             if not self.client._z.is_closed():
                 self.client._z.get(f"{self._key}?{self._params};{CLOSE_PARAM}", timeout=1.0)
@@ -220,13 +200,7 @@ class ZenohPolicySession(BlockingSessionCalls):
             log.debug("closing zenoh session %s: %s", self.session_id, zenoh_error_line(e))
         self.session_id = uuid.uuid4().hex
         self._params = f"{SESSION_PARAM}={self.session_id}"
-        self._reset = True
-
-    def __enter__(self) -> "ZenohPolicySession":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self.reset()
 
 
 def _wait_matching(querier: zenoh.Querier, timeout_s: float) -> bool:
