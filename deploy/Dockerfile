@@ -56,6 +56,7 @@ COPY server ./server
 COPY client ./client
 COPY sim_worker ./sim_worker
 COPY bench ./bench
+COPY cli ./cli
 COPY proto ./proto
 RUN --mount=type=cache,target=/root/.cache/pip \
     pip install . && rm -rf /src
@@ -78,6 +79,7 @@ COPY server ./server
 COPY client ./client
 COPY sim_worker ./sim_worker
 COPY bench ./bench
+COPY cli ./cli
 COPY proto ./proto
 RUN --mount=type=cache,target=/root/.cache/pip \
     pip install . && rm -rf /src

@@ -134,11 +134,13 @@ def test_expired_and_cancelled_requests_are_not_computed(make):
     b = make(model, max_batch_size=8, max_delay_s=0.0)
     submit(b, 0)
     assert model.entered.wait(5)
-    expired = submit(b, 1, deadline=time.monotonic() + 0.05)
+    deadline = time.monotonic() + 0.05
+    expired = submit(b, 1, deadline=deadline)
     cancelled = submit(b, 2)
     alive = submit(b, 3, deadline=time.monotonic() + 60)
     assert cancelled.cancel()
-    time.sleep(0.1)  # let the first deadline pass while the worker is busy
+    while time.monotonic() <= deadline:  # the first deadline passes while the worker is busy
+        time.sleep(0.005)
     model.gate.set()
     with pytest.raises(DeadlineExceeded, match="not computed"):
         expired.result(5)
