@@ -14,6 +14,14 @@ from tests.helpers import make_tiny_checkpoint  # noqa: E402
 torch.set_num_threads(1)
 
 
+def pytest_collection_modifyitems(items):
+    """A test module marked `unit` (pytestmark) holds fast in-process tests only; every other test is an
+    integration test (real servers, processes, rendering, training). `pytest -m unit` is the quick loop."""
+    for item in items:
+        if item.get_closest_marker("unit") is None:
+            item.add_marker(pytest.mark.integration)
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> str:
     """A tiny random-weight FlowPolicy checkpoint: 64 points, state 9, action 4, task door-open."""

@@ -11,6 +11,8 @@ from flowpolicy.client.session import (
     DROP_STREAM, RETRY_CODES, NoAnswer, Pause, Retry, Send, SessionCore, UnaryRetry, backoff_s, run_steps)
 from flowpolicy.v1 import policy_pb2 as pb
 
+pytestmark = pytest.mark.unit
+
 POINTS = np.zeros((8, 3), np.float32)
 AGENT_POS = np.zeros(5, np.float32)
 ACTIONS = np.arange(6, dtype=np.float32).reshape(3, 2)

@@ -14,6 +14,8 @@ import yaml
 from tests.deploy.deploy_support import DEPLOY, contract_flags, flags_in
 from tests.deploy.shell_support import exec_form, parse_dockerfile
 
+pytestmark = pytest.mark.unit
+
 COMPOSE = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
 SERVICES = COMPOSE["services"]
 _DEFAULT = re.compile(r"\$\{([A-Z_]+):-([^}]*)\}")

@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import re
 
+import pytest
 import yaml
 
 from tests.deploy.deploy_support import DEPLOY, dashboard, dashboard_exprs, dashboard_panels
+
+pytestmark = pytest.mark.unit
 
 DASH = dashboard()
 PANELS = [p for p in dashboard_panels() if p["type"] != "row"]

@@ -5,9 +5,12 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 import yaml
 
 from tests.deploy.deploy_support import DEPLOY, REPO, RULES_FILE, rules
+
+pytestmark = pytest.mark.unit
 
 PROM = DEPLOY / "prometheus"
 

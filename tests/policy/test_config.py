@@ -6,6 +6,8 @@ import pytest
 from flowpolicy.policy.config import PRESETS, PolicyConfig, PolicySpec, make_config
 from flowpolicy.policy.policy import Policy
 
+pytestmark = pytest.mark.unit
+
 
 def test_paper_preset_parameter_count_matches_reference():
     policy = Policy(make_config("paper", n_points=512, state_dim=9, action_dim=4))

@@ -6,6 +6,8 @@ from flowpolicy.policy.config import PolicySpec
 from flowpolicy.policy.dataset import DatasetError, DatasetWriter, read_dataset
 from flowpolicy.policy.windows import window_indices
 
+pytestmark = pytest.mark.unit
+
 
 def _episode(rng, length, n=16):
     return rng.random((length, n, 6)).astype(np.float32), rng.random((length, 9)), rng.random((length, 4))

@@ -1,9 +1,12 @@
 import math
 
+import pytest
 import torch
 
 from flowpolicy.policy.config import DDIMConfig
 from flowpolicy.policy.ddim import DDIM, cosine_alphas_cumprod
+
+pytestmark = pytest.mark.unit
 
 
 def test_cosine_schedule_is_decreasing_and_in_range():

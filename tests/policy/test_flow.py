@@ -8,6 +8,8 @@ from flowpolicy.policy.config import ConsistencyConfig, make_config
 from flowpolicy.policy.flow import consistency_fm_loss, euler_sample
 from flowpolicy.policy.policy import Policy
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.mark.parametrize("steps", [1, 2, 7])
 def test_constant_velocity_field_is_integrated_exactly(steps):

@@ -1,9 +1,12 @@
+import pytest
 import torch
 
 from flowpolicy.policy.config import PRESETS, make_config
 from flowpolicy.policy.encoder import ObsEncoder, PointEncoder
 from flowpolicy.policy.policy import Policy
 from flowpolicy.policy.unet import ConditionalUnet1D
+
+pytestmark = pytest.mark.unit
 
 
 def test_shapes_through_every_module():

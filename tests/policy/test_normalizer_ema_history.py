@@ -6,6 +6,8 @@ from flowpolicy.policy.ema import EMA, ema_decay
 from flowpolicy.policy.history import ObservationHistory
 from flowpolicy.policy.normalizer import RangeNormalizer
 
+pytestmark = pytest.mark.unit
+
 
 def test_normalizer_maps_to_unit_range_and_back():
     data = torch.stack([torch.linspace(-3, 5, 100), torch.linspace(0, 0.1, 100), torch.full((100,), 7.0)], dim=1)

@@ -9,6 +9,8 @@ from flowpolicy.policy.dataset import read_dataset
 from flowpolicy.policy.train import TrainConfig, _batch_rows, cosine_with_warmup, train
 from tests.helpers import make_toy_dataset
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):

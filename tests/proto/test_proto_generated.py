@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.unit
+
 ROOT = Path(__file__).resolve().parents[2]
 GENERATED = ("policy_pb2.py", "policy_pb2.pyi", "policy_pb2_grpc.py")
 

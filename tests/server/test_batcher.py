@@ -12,6 +12,8 @@ from flowpolicy.server.batcher import DynamicBatcher
 from flowpolicy.server.errors import DeadlineExceeded, InternalError, ResourceExhausted, Unavailable
 from tests.server.serving_helpers import wait_until
 
+pytestmark = pytest.mark.unit
+
 
 class GatedDoubler:
     """run_batch: x -> 2x, optionally blocking on a gate; records every batch it was given."""

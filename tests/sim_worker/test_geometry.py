@@ -9,6 +9,8 @@ import mujoco
 from flowpolicy.sim_worker.camera import CameraError, DepthCamera
 from flowpolicy.sim_worker.pointcloud import pixel_rays
 
+pytestmark = pytest.mark.unit
+
 BOX_POS = np.array([0.2, -0.1, 0.1])
 BOX_HALF = np.array([0.05, 0.08, 0.1])
 

@@ -8,6 +8,8 @@ import pytest
 
 from flowpolicy.sim_worker.gl import GLUnavailableError, egl_works, osmesa_works, select_gl
 
+pytestmark = pytest.mark.unit
+
 MISSING = ("libdoes-not-exist.so.0",)
 
 

@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 from flowpolicy.sim_worker.pointcloud import (
     covering_radius, crop, depth_to_world, fps_exact, fps_fast, pixel_rays, sample_points)
 
+pytestmark = pytest.mark.unit
+
 
 def test_flat_depth_backprojects_to_a_plane_with_the_right_extent():
     """A camera at height 2 looking straight down at a plane: z = 0 everywhere, and the footprint

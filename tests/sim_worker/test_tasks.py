@@ -4,6 +4,8 @@ import pytest
 
 from flowpolicy.sim_worker.tasks import ADROIT_TASKS, METAWORLD_TASKS, TaskError, resolve_task
 
+pytestmark = pytest.mark.unit
+
 
 def test_task_list_is_metaworlds():
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
