@@ -24,7 +24,7 @@ import time
 # grpc is first imported (a user's own setting wins).
 os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "0")
 
-from flowpolicy.sim_worker.cli_common import add_obs_args, obs_overrides  # noqa: E402
+from flowpolicy.sim_worker.cli_common import add_obs_args, obs_overrides, write_json  # noqa: E402
 from flowpolicy.user_errors import fail, user_errors  # noqa: E402
 
 PROG = "sim_worker"
@@ -216,9 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         summary.update(workers=workers, server=args.server, wall_s=round(time.perf_counter() - t0, 3),
                        steps_per_s=round(sum(r for r in rates if r), 2), per_worker_steps_per_s=rates)
         print_summary(summary)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(summary, f, indent=2)
+        write_json(args.json, summary)
         return 0
 
 

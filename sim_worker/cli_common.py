@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 from flowpolicy.sim_worker.observation import ObsConfig
 
@@ -38,3 +39,10 @@ def obs_overrides(args) -> dict:
 def obs_config_from_args(args, task, base: ObsConfig | None = None) -> ObsConfig:
     """The task defaults (or ``base``) with whatever observation flags the user gave."""
     return (base or ObsConfig.for_task(task)).with_overrides(**obs_overrides(args))
+
+
+def write_json(path: str | None, obj) -> None:
+    """The --json output of a command, if it was asked for."""
+    if path:
+        with open(path, "w") as f:
+            json.dump(obj, f, indent=2)

@@ -10,12 +10,11 @@ validation draws from a third stream, for choosing settings without touching the
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-from flowpolicy.sim_worker.cli_common import add_obs_args
-from flowpolicy.user_errors import fail, user_errors
+from flowpolicy.sim_worker.cli_common import add_obs_args, write_json
 from flowpolicy.sim_worker.seeding import LAYOUTS
+from flowpolicy.user_errors import fail, user_errors
 from flowpolicy.v1.spec import ModelSpec
 
 
@@ -108,9 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                                stop_on_success=not args.full_episodes, record=args.record,
                                record_episodes=args.record_episodes, progress=not args.no_progress)
         print_summary(summary)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(summary, f, indent=2)
+        write_json(args.json, summary)
         return 0
 
 

@@ -9,9 +9,9 @@ runner's success flag is reachable on each task. Prints one line per task and op
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+from flowpolicy.sim_worker.cli_common import write_json
 from flowpolicy.user_errors import user_errors
 
 DEFAULT_TASKS = "door-open,assembly,button-press-wall,drawer-open,hammer"
@@ -48,9 +48,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{s['task']}: {sum(e['success'] for e in s['episodes'])}/{s['n_episodes']} successful{span}; "
                   f"observation {s['obs_ms']['p50']} ms median", flush=True)
             out[s["task"]] = s
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(out, f, indent=2)
+        write_json(args.json, out)
         return 0
 
 
