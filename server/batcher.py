@@ -30,41 +30,13 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, InvalidStateError
-from dataclasses import dataclass
+from concurrent.futures import Future
 from typing import Any
 
 from flowpolicy.server.errors import DeadlineExceeded, InternalError, ResourceExhausted, Unavailable
+from flowpolicy.server.tickets import DROPPED, QUEUED, TAKEN, BatchInfo, Ticket, resolve_futures
 
 log = logging.getLogger(__name__)
-
-QUEUED, TAKEN, DROPPED = 0, 1, 2  # Ticket.state
-
-
-@dataclass(frozen=True)
-class BatchInfo:
-    """How one request was computed: seconds queued, seconds of its batch's pass, batch size."""
-
-    queue_wait_s: float
-    compute_s: float
-    batch_size: int
-
-
-class Ticket:
-    """One queued request. `outcome` is (output, BatchInfo) or a ServingError once it is decided."""
-
-    __slots__ = ("payload", "future", "enqueued", "deadline", "state", "outcome", "timer", "context")
-
-    def __init__(self, payload: Any, future: Any, enqueued: float, deadline: float | None):
-        self.payload = payload
-        self.future = future      # concurrent Future by default; whatever `deliver` resolves otherwise
-        self.enqueued = enqueued  # time.monotonic() at submit
-        self.deadline = deadline  # time.monotonic() after which it is not computed
-        self.state = QUEUED
-        self.outcome: Any = None
-        self.timer: Any = None    # the caller's deadline timer (the engine's asyncio TimerHandle)
-        self.context: Any = None  # the caller's own data (the engine's per-request fields)
-
 
 # run_batch(payloads) -> one output per payload, same order. Called on the worker thread only.
 RunBatch = Callable[[Sequence[Any]], Sequence[Any]]
@@ -72,18 +44,6 @@ RunBatch = Callable[[Sequence[Any]], Sequence[Any]]
 OnBatch = Callable[[int, float, Sequence[float]], None]
 # deliver(tickets) -> None: the decided tickets of one batch, worker thread.
 Deliver = Callable[[list[Ticket]], None]
-
-
-def resolve_futures(tickets: list[Ticket]) -> None:
-    """The default `deliver`: each ticket's concurrent Future gets its outcome (if still pending)."""
-    for t in tickets:
-        try:
-            if isinstance(t.outcome, Exception):
-                t.future.set_exception(t.outcome)
-            else:
-                t.future.set_result(t.outcome)
-        except InvalidStateError:  # cancelled after the worker took it
-            pass
 
 
 class DynamicBatcher:

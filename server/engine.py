@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flowpolicy.policy.history import ObservationHistory
-from flowpolicy.server.batcher import DynamicBatcher, Ticket
+from flowpolicy.server.batcher import DynamicBatcher
+from flowpolicy.server.tickets import Ticket
 from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted, Unavailable
 from flowpolicy.server.metrics import ServerMetrics
 from flowpolicy.server.models import Payload, ServedModel

@@ -22,7 +22,7 @@ import time
 import grpc
 from google.protobuf.message import DecodeError
 
-from flowpolicy.server.batcher import Ticket
+from flowpolicy.server.tickets import Ticket
 from flowpolicy.server import codec
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES, INTERNAL_MESSAGE
 from flowpolicy.server.engine import Engine
