@@ -33,7 +33,7 @@ class Observation(_message.Message):
     def __init__(self, points: _Optional[_Union[Tensor, _Mapping]] = ..., agent_pos: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("request_id", "model", "observation", "reset", "timeout_ms", "noise_seed", "observe_only")
+    __slots__ = ("request_id", "model", "observation", "reset", "timeout_ms", "noise_seed", "observe_only", "episode_end")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
@@ -41,6 +41,7 @@ class ActRequest(_message.Message):
     TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
     NOISE_SEED_FIELD_NUMBER: _ClassVar[int]
     OBSERVE_ONLY_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_END_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     model: str
     observation: Observation
@@ -48,7 +49,14 @@ class ActRequest(_message.Message):
     timeout_ms: int
     noise_seed: int
     observe_only: bool
-    def __init__(self, request_id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., reset: _Optional[bool] = ..., timeout_ms: _Optional[int] = ..., noise_seed: _Optional[int] = ..., observe_only: _Optional[bool] = ...) -> None: ...
+    episode_end: EpisodeEnd
+    def __init__(self, request_id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., reset: _Optional[bool] = ..., timeout_ms: _Optional[int] = ..., noise_seed: _Optional[int] = ..., observe_only: _Optional[bool] = ..., episode_end: _Optional[_Union[EpisodeEnd, _Mapping]] = ...) -> None: ...
+
+class EpisodeEnd(_message.Message):
+    __slots__ = ("success",)
+    SUCCESS_FIELD_NUMBER: _ClassVar[int]
+    success: bool
+    def __init__(self, success: _Optional[bool] = ...) -> None: ...
 
 class Status(_message.Message):
     __slots__ = ("code", "message")
@@ -105,7 +113,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size", "max_request_bytes")
+    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size", "max_request_bytes", "current", "pinned")
     NAME_FIELD_NUMBER: _ClassVar[int]
     N_POINTS_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -121,6 +129,8 @@ class ModelInfo(_message.Message):
     OBS_META_JSON_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     MAX_REQUEST_BYTES_FIELD_NUMBER: _ClassVar[int]
+    CURRENT_FIELD_NUMBER: _ClassVar[int]
+    PINNED_FIELD_NUMBER: _ClassVar[int]
     name: str
     n_points: int
     state_dim: int
@@ -136,4 +146,36 @@ class ModelInfo(_message.Message):
     obs_meta_json: str
     max_batch_size: int
     max_request_bytes: int
-    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ..., max_request_bytes: _Optional[int] = ...) -> None: ...
+    current: bool
+    pinned: bool
+    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ..., max_request_bytes: _Optional[int] = ..., current: _Optional[bool] = ..., pinned: _Optional[bool] = ...) -> None: ...
+
+class LoadModelChunk(_message.Message):
+    __slots__ = ("name", "data")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    data: bytes
+    def __init__(self, name: _Optional[str] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class UnloadModelRequest(_message.Message):
+    __slots__ = ("name", "version")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    version: str
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
+
+class UnloadModelResponse(_message.Message):
+    __slots__ = ("versions",)
+    VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    versions: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, versions: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class PinModelRequest(_message.Message):
+    __slots__ = ("name", "version")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    version: str
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...

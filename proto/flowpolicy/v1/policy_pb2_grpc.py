@@ -184,3 +184,172 @@ class PolicyService:
             timeout,
             metadata,
             _registered_method=True)
+
+
+class AdminServiceStub:
+    """Changing the served models of a running server (fp-serve --admin-token-file): guarded by its own
+    bearer tokens, so that a robot's token cannot change models. Absent without that flag.
+    """
+
+    def __init__(self, channel):
+        """Constructor.
+
+        Args:
+            channel: A grpc.Channel.
+        """
+        self.LoadModel = channel.stream_unary(
+                '/flowpolicy.v1.AdminService/LoadModel',
+                request_serializer=flowpolicy_dot_v1_dot_policy__pb2.LoadModelChunk.SerializeToString,
+                response_deserializer=flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.FromString,
+                _registered_method=True)
+        self.UnloadModel = channel.unary_unary(
+                '/flowpolicy.v1.AdminService/UnloadModel',
+                request_serializer=flowpolicy_dot_v1_dot_policy__pb2.UnloadModelRequest.SerializeToString,
+                response_deserializer=flowpolicy_dot_v1_dot_policy__pb2.UnloadModelResponse.FromString,
+                _registered_method=True)
+        self.PinModel = channel.unary_unary(
+                '/flowpolicy.v1.AdminService/PinModel',
+                request_serializer=flowpolicy_dot_v1_dot_policy__pb2.PinModelRequest.SerializeToString,
+                response_deserializer=flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.FromString,
+                _registered_method=True)
+
+
+class AdminServiceServicer:
+    """Changing the served models of a running server (fp-serve --admin-token-file): guarded by its own
+    bearer tokens, so that a robot's token cannot change models. Absent without that flag.
+    """
+
+    def LoadModel(self, request_iterator, context):
+        """Upload a checkpoint as model `name` (the first chunk names it; the data of all chunks, in order,
+        is the file). It is checked like a file at start-up and warmed up; then new episodes get it.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def UnloadModel(self, request, context):
+        """Unload one version of a model (or, with version empty, every version): running episodes finish
+        on it, new ones get NOT_FOUND (or the model's other versions); memory is freed after the last.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def PinModel(self, request, context):
+        """Serve new episodes of `name` with a loaded `version` (rollback) until unpinned (version empty).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+
+def add_AdminServiceServicer_to_server(servicer, server):
+    rpc_method_handlers = {
+            'LoadModel': grpc.stream_unary_rpc_method_handler(
+                    servicer.LoadModel,
+                    request_deserializer=flowpolicy_dot_v1_dot_policy__pb2.LoadModelChunk.FromString,
+                    response_serializer=flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.SerializeToString,
+            ),
+            'UnloadModel': grpc.unary_unary_rpc_method_handler(
+                    servicer.UnloadModel,
+                    request_deserializer=flowpolicy_dot_v1_dot_policy__pb2.UnloadModelRequest.FromString,
+                    response_serializer=flowpolicy_dot_v1_dot_policy__pb2.UnloadModelResponse.SerializeToString,
+            ),
+            'PinModel': grpc.unary_unary_rpc_method_handler(
+                    servicer.PinModel,
+                    request_deserializer=flowpolicy_dot_v1_dot_policy__pb2.PinModelRequest.FromString,
+                    response_serializer=flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.SerializeToString,
+            ),
+    }
+    generic_handler = grpc.method_handlers_generic_handler(
+            'flowpolicy.v1.AdminService', rpc_method_handlers)
+    server.add_generic_rpc_handlers((generic_handler,))
+    server.add_registered_method_handlers('flowpolicy.v1.AdminService', rpc_method_handlers)
+
+
+ # This class is part of an EXPERIMENTAL API.
+class AdminService:
+    """Changing the served models of a running server (fp-serve --admin-token-file): guarded by its own
+    bearer tokens, so that a robot's token cannot change models. Absent without that flag.
+    """
+
+    @staticmethod
+    def LoadModel(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_unary(
+            request_iterator,
+            target,
+            '/flowpolicy.v1.AdminService/LoadModel',
+            flowpolicy_dot_v1_dot_policy__pb2.LoadModelChunk.SerializeToString,
+            flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def UnloadModel(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flowpolicy.v1.AdminService/UnloadModel',
+            flowpolicy_dot_v1_dot_policy__pb2.UnloadModelRequest.SerializeToString,
+            flowpolicy_dot_v1_dot_policy__pb2.UnloadModelResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PinModel(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/flowpolicy.v1.AdminService/PinModel',
+            flowpolicy_dot_v1_dot_policy__pb2.PinModelRequest.SerializeToString,
+            flowpolicy_dot_v1_dot_policy__pb2.ModelInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
