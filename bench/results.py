@@ -1,168 +1,208 @@
-"""fp-bench results: run whatever is missing of the declared run matrix, then rebuild docs/RESULTS.md.
+"""fp-bench results: run whatever is missing of the declared run matrix, then rebuild the tables of docs/RESULTS.md.
 
-    fp-bench results                      # every declared run, resumable; rebuilds the report
+    fp-bench results                      # every declared run, resumable; rebuilds the report's tables
     fp-bench results --list               # the matrix and what is done / pending
     fp-bench results --runs door-open/flowpolicy/s0 --runs door-open/ddim/s0
-    fp-bench results --report-only        # rebuild docs/RESULTS.md and its plot from docs/results/*.json
-    fp-bench results --next               # the same for the next matrix (NEXT, when one is declared), beside it
+    fp-bench results --report-only        # only rebuild the tables from docs/results/*.json
+    fp-bench results --next               # the next matrix instead (NEXT in bench/results_matrix.py)
 
-Each stage calls the project's own command (fp-collect, fp-train, fp-eval, expert_check) with the argv
-that docs/RESULTS.md prints, and is skipped when its output already exists; an interrupted training
-run continues from its .state file. Success figures are the env's success flags on the evaluation
-layouts of seeds 0, 1, 2 (disjoint from the demo layouts); nothing is tuned on them.
+The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
+resumes after an interruption, on another day or another machine):
+    collect  fp-collect -> <work>/data/<task>.zarr           (demos + 1 held-out episode, shared by a task's runs)
+    train    fp-train   -> <work>/<task>/<method>-s<seed>.pt  (resumes from its .state file)
+    eval     fp-eval    -> <work>/<task>/<method>-s<seed>.eval.json
+    record              -> <docs>/<task>__<method>__s<seed>.json, with the exact command of each stage
+and once per task the scripted expert on the same episodes -> <docs>/<task>__expert.json. Success figures are the
+env's success flags on the evaluation layouts of the eval seeds (disjoint from the demo layouts); nothing is tuned
+on them. A rebuild rewrites only the report's tables, between their markers: its prose is written by people.
 """
 from __future__ import annotations
 
 import argparse
+import fcntl
+import importlib
 import sys
 import time
-from dataclasses import fields
+from contextlib import contextmanager
+from dataclasses import fields, replace
 from pathlib import Path
 
-from .results_matrix import DECLARED, NEXT, SHIPPED, Layout, Run, Settings, parse_run, with_overrides
-from .results_stages import (ResultsError, RunLock, ensure_evaluated, ensure_expert, ensure_per_call,
-                             ensure_trained, read_ckpt_header, record_run, ship)
+from . import results_matrix
+from .results_report import build
+from .results_stages import (EXPERT, Commands, Matrix, ResultsError, Settings, ensure_expert, parse_run, read_header,
+                             record_run, ship)
 
 PROG = "fp-bench results"
 WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
-# The settings that have a flag of their own (the demo seed has none): argparse dests = Settings field names.
-SETTINGS = tuple(f.name for f in fields(Settings) if f.name != "demo_seed")
+FLAGS = tuple(f.name for f in fields(Settings) if f.name != "demo_seed")    # the settings with a flag of their own
+HELP = {"rollout_episodes": "in-training simulator episodes per eval point (0: none)",
+        "delta_t": "FlowPolicy's consistency time gap", "eval_seeds": "e.g. 0,1,2"}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--runs", action="append", type=parse_run, metavar="TASK/METHOD/sSEED",
+def hhmm(text: str) -> tuple[int, int]:
+    return tuple(time.strptime(text, "%H:%M")[3:5])
+
+
+def seeds(text: str) -> tuple[int, ...]:
+    from flowpolicy.sim_worker.seeding import parse_seeds
+    try:
+        return tuple(parse_seeds(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str):      # one line, not the usage block
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(data=results_matrix) -> argparse.ArgumentParser:
+    p = Parser(prog=PROG, description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+               formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", action="append", metavar="TASK/METHOD/sSEED",
                    help="run only these (repeatable; default: the declared matrix)")
     p.add_argument("--list", action="store_true", help="print the matrix and each run's status, run nothing")
     p.add_argument("--report-only", action="store_true", help="only rebuild the report from the result JSONs")
-    p.add_argument("--no-train-after", metavar="HH:MM", help="start no training stage after this UTC time")
-    p.add_argument("--next", action="store_true",
-                   help="the next matrix instead (NEXT in bench/results_matrix.py: its own folders and settings); "
-                        "docs/RESULTS.md is rebuilt too, it summarises the next matrix")
+    p.add_argument("--no-train-after", metavar="HH:MM", type=hhmm, help="start no training stage after this UTC time")
+    p.add_argument("--next", action="store_true", help="the next matrix instead (NEXT in bench/results_matrix.py): "
+                   "its own folders, settings and report")
     p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
     p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
-    p.add_argument("--report", help=f"report to rebuild (default {REPORT})")
+    p.add_argument("--report", help=f"report whose tables to rebuild (default {REPORT})")
     p.add_argument("--ship", action="append", metavar="TASK/METHOD/sSEED=PATH",
                    help="export a finished run's checkpoint to PATH (default: the declared shipped ones; 'none')")
     g = p.add_argument_group("settings (default: the declared matrix's; a changed setting needs fresh --work/--docs)")
-    g.add_argument("--preset"); g.add_argument("--steps", type=int); g.add_argument("--batch-size", type=int)
-    g.add_argument("--n-points", type=int); g.add_argument("--demos", type=int); g.add_argument("--episodes", type=int)
-    g.add_argument("--eval-seeds", help="e.g. 0,1,2"); g.add_argument("--max-steps", type=int)
-    g.add_argument("--eval-every", type=int); g.add_argument("--threads", type=int); g.add_argument("--lr", type=float)
-    g.add_argument("--warmup", type=int)
-    g.add_argument("--rollout-episodes", type=int, help="in-training simulator episodes per eval point (0: none)")
-    g.add_argument("--delta-t", type=float, help="FlowPolicy's consistency time gap")
+    for name in FLAGS:
+        default = data.SETTINGS[name]
+        kind = int if default is None else {int: int, float: float, tuple: seeds}.get(type(default), str)
+        g.add_argument("--" + name.replace("_", "-"), type=kind, help=HELP.get(name))
     return p
 
 
-def _after(hhmm: str | None) -> bool:
-    if not hhmm:
-        return False
-    h, m = (int(x) for x in hhmm.split(":"))
-    now = time.gmtime()
-    return (now.tm_hour, now.tm_min) >= (h, m)
-
-
-def _ships(args) -> dict[Run, Path]:
+def shipped(args, data) -> dict:
+    """--ship TASK/METHOD/sSEED=PATH (repeatable, 'none': nothing), else the declared shipped checkpoints."""
     if not args.ship:
-        return {r: Path(p) for r, p in SHIPPED.items()}
-    out = {}
-    for item in args.ship:
-        if item == "none":
-            continue
-        run, sep, path = item.partition("=")
-        if not sep or not path:
-            raise ValueError(f"bad --ship {item!r}: use TASK/METHOD/sSEED=PATH")
-        out[parse_run(run)] = Path(path)
-    return out
+        return {parse_run(r, data): Path(p) for r, p in data.SHIPPED.items()}
+    pairs = [item.partition("=") for item in args.ship if item != "none"]
+    if any(not sep or not path for _, sep, path in pairs):
+        raise ValueError("bad --ship: use TASK/METHOD/sSEED=PATH or none")
+    return {parse_run(r, data): Path(path) for r, _, path in pairs}
 
 
-def status(run: Run, s: Settings, lay: Layout) -> str:
-    if lay.result(run).exists():
+def matrix(args, data=results_matrix) -> Matrix:
+    """The matrix the arguments name: the declared one (with their folders and settings) or the next one."""
+    runs, defaults = tuple(parse_run(r, data) for r in data.RUNS), Settings(**data.SETTINGS)
+    if not args.next:
+        given = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
+        return Matrix(runs, replace(defaults, **given), Path(args.work or WORK), Path(args.docs or DOCS),
+                      Path(args.report or REPORT), shipped(args, data))
+    if data.NEXT is None:
+        raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
+                         "the declared matrix runs without --next")
+    given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *FLAGS)
+             if getattr(args, k) is not None]
+    if given:
+        raise ValueError("--next runs the next matrix with its own folders and settings (NEXT in "
+                         f"bench/results_matrix.py); drop {' '.join(given)}")
+    n = data.NEXT
+    return Matrix(runs, replace(defaults, **n["settings"]), Path(n["work"]), Path(DOCS) / n["folder"],
+                  Path(n["report"]), {}, f"{PROG} --next")
+
+
+def project_commands() -> Commands:
+    """The project CLIs the stages run, by the program name their recorded command lines start with."""
+    def main_of(module: str):
+        return lambda argv: importlib.import_module(f"flowpolicy.{module}").main(argv)
+    return {"fp-collect": main_of("sim_worker.collect_cli"), "fp-train": main_of("policy.train_cli"),
+            "fp-eval": main_of("sim_worker.eval_cli"), EXPERT: main_of("sim_worker.expert_check")}
+
+
+@contextmanager
+def run_lock(path: Path, peek: bool = False):
+    """-> whether this process holds <path>.lock for the block: two `fp-bench results` never work on one run at
+    once (both would resume its .state file). The OS drops the lock when its process ends, however it ends;
+    `peek`: only look (no lock file is made)."""
+    lock = path.with_name(path.name + ".lock")
+    if peek and not lock.exists():
+        yield True
+        return
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:          # closing the file releases the lock
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        yield True
+
+
+def steps_done(run, m: Matrix) -> int:
+    return read_header(m.ckpt(run))["provenance"].get("steps_done", 0) if m.ckpt(run).exists() else 0
+
+
+def status(run, m: Matrix) -> str:
+    if m.result(run).exists():
         return "done"
-    running = " (a process is on it)" if RunLock(lay.ckpt(run)).busy() else ""
-    if lay.ckpt(run).exists():
-        done = read_ckpt_header(lay.ckpt(run))["provenance"].get("steps_done", 0)
-        return ("trained, not evaluated" if done == s.steps else f"training: step {done}/{s.steps} saved") + running
-    return "pending" + running
+    with run_lock(m.ckpt(run), peek=True) as free:
+        busy = "" if free else " (a process is on it)"
+    done, steps = steps_done(run, m), m.settings.steps
+    return ("pending" if not m.ckpt(run).exists() else "trained, not evaluated" if done == steps
+            else f"training: step {done}/{steps} saved") + busy
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_all(m: Matrix, runs: list, commands: Commands, log, no_train_after: tuple[int, int] | None = None) -> None:
+    """Runs, records and ships what is missing of `runs`; a run that another process is on is skipped."""
+    for r in runs:
+        if m.result(r).exists():
+            continue
+        if no_train_after and tuple(time.gmtime()[3:5]) >= no_train_after and steps_done(r, m) != m.settings.steps:
+            log(f"{r.label}: not started (past --no-train-after {'%02d:%02d' % no_train_after}); pending")
+            continue
+        with run_lock(m.ckpt(r)) as held:
+            if not held:
+                log(f"{r.label}: another process is working on it; skipped")
+                continue
+            # the wall clock in the log says how long a whole run takes (collect, train, evaluate)
+            log(f"== {r.label} (started {time.strftime('%H:%M', time.gmtime())} UTC)")
+            t0 = time.monotonic()
+            rec = record_run(r, m, commands, log)
+            log(f"{r.label}: success {rec['success_mean']:.3f} +- {rec['success_std']:.3f} ({rec['successes']}/"
+                f"{rec['episodes']}), {rec['train_seconds']:.0f} s training, "
+                f"{(time.monotonic() - t0) / 60:.1f} min in all")
+        with run_lock(m.docs / f"{r.task}__expert.json") as held:
+            if held:
+                ensure_expert(r.task, m, commands, log)
+    for r, dest in m.shipped.items():
+        if m.result(r).exists():
+            ship(r, dest, m, commands, log)
+
+
+def main(argv: list[str] | None = None, *, commands: Commands | None = None, data=results_matrix) -> int:
+    """`commands`: the programs the stages run (default: the project CLIs); `data`: the matrix, as
+    bench/results_matrix.py declares it."""
+    args = build_parser(data).parse_args(argv)
     log = lambda msg: print(msg, flush=True)  # noqa: E731
     try:
-        if args.eval_seeds:
-            args.eval_seeds = tuple(int(x) for x in args.eval_seeds.split(","))
-        overrides = {k: getattr(args, k) for k in SETTINGS}
-        main_lay = Layout(Path(args.work or WORK), Path(args.docs or DOCS), Path(args.report or REPORT))
-        if args.next:
-            if NEXT is None:
-                raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
-                                 "the declared matrix runs without --next")
-            given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *SETTINGS)
-                     if getattr(args, k) is not None]
-            if given:
-                raise ValueError(f"--next runs the next matrix with its own folders and settings (NEXT in "
-                                 f"bench/results_matrix.py); drop {' '.join(given)}")
-            s, lay, ships = NEXT.settings(), NEXT.layout(main_lay.docs), {}
-        else:
-            s, lay, ships = with_overrides(Settings(), **overrides), main_lay, _ships(args)
-        runs = list(dict.fromkeys(args.runs or DECLARED))
-        from . import results_report
+        m = matrix(args, data)
+        runs = list(dict.fromkeys(parse_run(r, data) for r in args.runs)) if args.runs else list(m.runs)
         if args.list:
             for r in runs:
-                log(f"{r.label:36s} {status(r, s, lay)}")
+                log(f"{r.label:36s} {status(r, m)}")
             return 0
         if not args.report_only:
-            for r in runs:
-                if lay.result(r).exists():
-                    continue
-                if not lay.ckpt(r).exists() or read_ckpt_header(lay.ckpt(r))["provenance"].get("steps_done") != s.steps:
-                    if _after(args.no_train_after):
-                        log(f"{r.label}: not started (past --no-train-after {args.no_train_after}); pending")
-                        continue
-                lock = RunLock(lay.ckpt(r))
-                if not lock.acquire():
-                    log(f"{r.label}: another process is working on it ({lock.path}); skipped")
-                    continue
-                try:
-                    # The wall clock in the log says how long a whole run takes (collect, train, evaluate).
-                    log(f"== {r.label} (started {time.strftime('%H:%M', time.gmtime())} UTC)")
-                    t0 = time.monotonic()
-                    header = ensure_trained(r, s, lay, log)
-                    summary = ensure_evaluated(r, s, lay, log)
-                    res = record_run(r, s, lay, header, summary)
-                    log(f"{r.label}: success {res['success_mean']:.3f} +- {res['success_std']:.3f} "
-                        f"({res['successes']}/{res['episodes']}), {res['train_seconds']:.0f} s training, "
-                        f"{(time.monotonic() - t0) / 60:.1f} min in all")
-                finally:
-                    lock.release()
-                expert_lock = RunLock(lay.expert_result(r.task))
-                if expert_lock.acquire():
-                    try:
-                        ensure_expert(r.task, s, lay, log)
-                    finally:
-                        expert_lock.release()
-            for r, dest in ships.items():
-                if lay.result(r).exists():
-                    ship(r, dest, lay, log)
-                    ensure_per_call(r, s, lay, dest, log)
-        # The report always covers the whole declared matrix (so unrun rows show as pending) plus any extra runs.
-        results_report.build(lay, list(dict.fromkeys([*DECLARED, *runs])), s,
-                             shipped={r: str(p) for r, p in ships.items()},
-                             command=f"{PROG} --next" if args.next else PROG)
-        log(f"report: {lay.report}")
-        if args.next:           # the declared report summarises the next matrix
-            results_report.build(main_lay, list(DECLARED), Settings(), shipped={r: str(p) for r, p in SHIPPED.items()})
-            log(f"report: {main_lay.report}")
+            run_all(m, runs, commands or project_commands(), log, args.no_train_after)
+        # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
+        build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
+        log(f"report: {m.report}")
         return 0
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        raise                       # the reader went away: fp-bench's own handler ends quietly
     except (ResultsError, ValueError, OSError) as e:
         print(f"{PROG}: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 1
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""`fp-bench probe` end to end on tiny settings: the matrix's dataset -> train -> validation episodes -> JSON.
+"""`fp-bench probe` end to end on tiny settings, with the real fp-train and fp-eval: the matrix's dataset ->
+train -> validation episodes -> JSON.
 
 The figures are checked against the env's episode flags and the validation layout stream, never asserted.
 """
@@ -9,8 +10,9 @@ from dataclasses import replace
 
 import pytest
 
-from flowpolicy.bench import cli, probe
-from flowpolicy.bench.results_matrix import Run, Settings
+from flowpolicy.bench import cli, probe, results_matrix
+from flowpolicy.bench.results_report import probe_table
+from flowpolicy.bench.results_stages import Run, Settings
 from flowpolicy.policy import train_cli
 from flowpolicy.sim_worker.observation import ObsConfig
 from flowpolicy.sim_worker.seeding import layout_seed
@@ -56,9 +58,10 @@ def test_the_probe_scores_the_validation_layouts(root):
     settings = probe_cmd[probe_cmd.index("--") + 1:]
     assert probe_cmd[probe_cmd.index("--data-work") + 1] == str(root / "matrix")     # the same demos
     assert not {"--data", "--out", "--method", "--seed"} & set(settings)     # the probe's own options set those
-    later = replace(Settings(), steps=3000, delta_t=0.5, lr=1e-4)
-    repeated = probe.probe_argvs(Run("door-open", "flowpolicy", 0), later, probe.ProbeLayout(
-        root / "matrix", root / "probes", root / "docs", "tiny"), settings)[0]
+    later = replace(Settings(**results_matrix.SETTINGS), steps=3000, delta_t=0.5, lr=1e-4)
+    ckpt = root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.pt"
+    repeated = probe.probe_argvs(Run("door-open", "flowpolicy", 0), later, root / "matrix" / "data" / "door-open.zarr",
+                                 ckpt, ckpt.with_suffix(".validation.json"), settings)[0]
     parse = train_cli.build_parser().parse_args
     assert parse(repeated) == parse(train[1:])
     assert rec["commands"]["eval"].endswith("--layouts validation")
@@ -73,6 +76,7 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     assert probe.main(_args(root) + ["--", *TINY[:-1], "0.1"]) == 2      # same name, another delta_t
     err = capsys.readouterr().err.strip()
     assert err.startswith("fp-bench probe: error: ") and "delta_t 0.05 != 0.1" in err and len(err.splitlines()) == 1
+    assert "trained with other settings" in err and "choose another --name" in err
     assert probe.main(_args(root) + ["--", *TINY, "--prediction", "sample"]) == 2   # another network output
     assert "prediction velocity != sample" in capsys.readouterr().err
     assert probe.main(_args(root) + ["--", *TINY, "--pair-limit", "segment"]) == 2   # pairs kept in a segment
@@ -94,9 +98,18 @@ def test_list_prints_the_recorded_probes(root, capsys):
 
 def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     rec = json.loads((root / "docs" / "door-open__flowpolicy__s0__tiny.json").read_text())
-    assert "| 0.05 |" in probe.probe_lines([rec])[-1]
+    assert "| 0.05 |" in probe_table([rec])[-1]
     rec = {**rec, "prediction": "sample", "num_segments": 1, "pair_limit": "segment"}
-    assert "| 0.05, predicts the sample, 1 segment, pairs within their segment |" in probe.probe_lines([rec])[-1]
+    assert "| 0.05, predicts the sample, 1 segment, pairs within their segment |" in probe_table([rec])[-1]
+    assert "| 0.05, 3 segments, pairs within their segment |" in probe_table([{**rec, "num_segments": 3,
+                                                                              "prediction": "velocity"}])[-1]
+
+
+def exit_code(argv: list[str]) -> int:
+    try:
+        return probe.main(argv)
+    except SystemExit as e:                      # argparse's own refusals
+        return e.code
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -104,18 +117,28 @@ def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     (["--task", "door-open", "--name", "../x"], "bad probe name"),
     (["--task", "door-open", "--name", "x", "--val-seeds", "a"], "bad seed list"),
     (["--task", "shelf-place", "--name", "x"], "shelf-place is a test task"),
+    (["--task", "juggle", "--name", "x"], "unknown task 'juggle'"),
+    (["--task", "door-open", "--name", "x", "--method", "dp3"], "invalid choice: 'dp3'"),
 ])
 def test_bad_arguments_are_one_line(tmp_path, argv, message, capsys):
-    assert probe.main(argv + ["--docs", str(tmp_path)]) == 2
+    assert exit_code(argv + ["--docs", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
+    assert err.startswith("fp-bench probe: error: ") and message in err and len(err.splitlines()) == 1
+
+
+def test_a_corrupt_probe_json_is_one_clear_error(tmp_path, capsys):
+    (tmp_path / "door-open__ddim__s0__x.json").write_text('{"name": "x"}')
+    assert probe.main(["--list", "--docs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "door-open__ddim__s0__x.json: not a result record (no " in err and len(err.splitlines()) == 1
 
 
 def test_the_declared_split_is_disjoint_and_covers_every_group():
-    from flowpolicy.bench.results_matrix import DEV_TASKS, TASKS, TEST_TASKS
+    from flowpolicy.bench.results_matrix import DEV_TASKS, RUNS, TEST_TASKS
+    from flowpolicy.bench.results_stages import parse_run
     from flowpolicy.sim_worker.tasks import resolve_task
 
-    assert not set(DEV_TASKS) & set(TEST_TASKS) and set(TASKS) <= set(DEV_TASKS)
+    assert not set(DEV_TASKS) & set(TEST_TASKS) and {parse_run(r).task for r in RUNS} <= set(DEV_TASKS)
     groups = ("easy", "medium", "hard", "very hard")
     assert len(TEST_TASKS) >= 10 and all(list(TEST_TASKS.values()).count(g) >= 2 for g in groups)
     assert set(DEV_TASKS.values()) | set(TEST_TASKS.values()) == set(groups)
