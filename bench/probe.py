@@ -27,29 +27,24 @@ from .results_stages import (Commands, ResultsError, Run, Settings, collect_argv
                              training_history, write_json)
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-OWN = ("--data", "--out", "--method", "--seed")     # fp-train options the probe's own options set
+# fp-train options that the probe's own options set: the rest of its fp-train argv, after `fp-bench probe --`, is
+# every setting of the probe, so that its recorded command repeats it even after the matrix's settings change
+OWN = ("--data", "--out", "--method", "--seed")
+
+
+def without(argv: list[str], options) -> list[str]:
+    """`argv` less the `options` and their values."""
+    out, i = [], 0
+    while i < len(argv):
+        n = 2 if i + 1 < len(argv) and not argv[i + 1].startswith("--") else 1
+        out += [] if argv[i] in options else argv[i:i + n]
+        i += n
+    return out
 
 
 def override(base: list[str], extra: list[str]) -> list[str]:
-    """`base` argv with the options of `extra` put in: "--steps 4000" replaces base's "--steps 1000" in place,
-    options base lacks are appended, so the recorded command names each option once."""
-    out, rest, i = list(base), [], 0
-    while i < len(extra):
-        takes_value = i + 1 < len(extra) and not extra[i + 1].startswith("--")
-        j = out.index(extra[i]) if extra[i] in out else -1
-        if takes_value and 0 <= j < len(out) - 1 and not out[j + 1].startswith("--"):
-            out[j + 1] = extra[i + 1]
-        elif j < 0:
-            rest += extra[i:i + 1 + takes_value]
-        i += 1 + takes_value
-    return out + rest
-
-
-def probe_settings(train: list[str]) -> list[str]:
-    """fp-train argv less the OWN options: after `fp-bench probe --`, every setting of the probe, so that its
-    recorded command repeats it even after the matrix's settings change."""
-    keep = [i for i in range(len(train)) if train[i] not in OWN and (i == 0 or train[i - 1] not in OWN)]
-    return [train[i] for i in keep]
+    """`base` argv with the options of `extra` instead of its own, so the recorded command names each once."""
+    return without(base, {a for a in extra if a.startswith("--")}) + extra
 
 
 def probe_argvs(run: Run, s: Settings, data: Path, ckpt: Path, out: Path, extra: list[str]) -> tuple[list, list]:
@@ -71,7 +66,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
         raise ResultsError(f"{out}: not an evaluation on the validation layouts; delete it to rerun")
     prov, tc, history = header["provenance"], header["provenance"]["train"], training_history(ckpt)
     probe = ["--task", run.task, "--method", run.method, "--seed", str(run.seed), "--name", name, "--data-work",
-             str(data_work), "--", *probe_settings(train)]
+             str(data_work), "--", *without(train, OWN)]
     rec = {"name": name, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"],
            **flow_settings(header["config"]), "crop": (header.get("obs_meta") or {}).get("crop"),

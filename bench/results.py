@@ -29,8 +29,9 @@ from pathlib import Path
 
 from . import results_matrix
 from .results_report import build
-from .results_stages import (EXPERT, Commands, Matrix, ResultsError, Settings, ensure_expert, parse_run, read_header,
-                             record_run, ship)
+from .results_stages import (EXPERT, Commands, Matrix, ResultsError, Run, Settings, ensure_evaluated, ensure_expert,
+                             eval_argv, parse_run, read_header, read_json, record_run, sha256, shell, success,
+                             write_json)
 
 PROG = "fp-bench results"
 WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
@@ -134,6 +135,41 @@ def run_lock(path: Path, peek: bool = False):
             yield False
             return
         yield True
+
+
+HALF_MIN_NUMEL = 4096   # weight tensors at least this large are stored as float16 in a shipped checkpoint
+
+
+def ship(run: Run, dest: Path, m: Matrix, commands: Commands, log) -> None:
+    """Exports a finished run's EMA weights alone to `dest` (the large ones as float16; the loader casts them
+    back), then scores the file with one history frame per call, as fp-serve + sim_worker see it."""
+    import copy
+
+    from flowpolicy.policy.checkpoint import load_checkpoint, save_checkpoint
+    rec = read_json(m.result(run))
+    if not dest.exists() or read_header(dest)["provenance"].get("source_sha256") != rec["checkpoint"]["sha256"]:
+        if not m.ckpt(run).exists():
+            raise ResultsError(f"{m.ckpt(run)}: not there, and shipping {run.label} to {dest} exports it")
+        ck = load_checkpoint(m.ckpt(run))
+        half = copy.deepcopy(ck.policy)
+        for p in half.parameters():                     # normalizer statistics are buffers: they stay float32
+            if p.numel() >= HALF_MIN_NUMEL:
+                p.data = p.data.half()
+        prov = dict(ck.provenance, source_sha256=rec["checkpoint"]["sha256"], run=run.label, commands=rec["commands"],
+                    storage=f"float16 for weight tensors >= {HALF_MIN_NUMEL} elements",
+                    eval={k: rec[k] for k in ("success_per_seed", "episodes", "eval_seeds")})
+        save_checkpoint(dest, half, task=ck.task, obs_meta=ck.obs_meta, provenance=prov)
+        if dest.stat().st_size > 20 * 2**20:
+            dest.unlink()
+            raise ResultsError(f"{dest}: over the 20 MB limit for shipped checkpoints")
+        log(f"shipped {run.label} -> {dest} ({dest.stat().st_size / 2**20:.1f} MB)")
+    if rec.get("per_call", {}).get("shipped_sha256") != sha256(dest):
+        out = m.ckpt(run, ".eval-per-call.json")
+        argv = eval_argv(run, m.settings, dest, out) + ["--history", "per-call"]
+        summary = ensure_evaluated(dest, out, argv, commands, log)
+        rec["per_call"] = {**success(summary["per_seed_success_rate"], summary["episodes"]),
+                           "command": shell("fp-eval", argv), "ckpt": str(dest), "shipped_sha256": sha256(dest)}
+        write_json(m.result(run), rec)
 
 
 def steps_done(run, m: Matrix) -> int:

@@ -142,13 +142,15 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "commands": "Reproduce"}
 
 
-def fill(text: str, name: str, lines: list[str]) -> str:
+def fill(text: str, name: str, lines: list[str], where: Path) -> str:
     """`text` with the table `name` between its markers replaced by `lines` (added at the end if it has none)."""
     start, end = f"<!-- fp-bench results: {name} -->", f"<!-- end of fp-bench results: {name} -->"
     i, j = text.find(start), text.find(end)
     block = "\n".join([start, *lines, end])
-    if i < 0 or j < i:
+    if i < 0 and j < 0:
         return text.rstrip("\n") + f"\n\n## {TITLES[name]}\n\n{block}\n"
+    if i < 0 or j < i or text.count(start) + text.count(end) > 2:    # never guess where the prose ends
+        raise ResultsError(f"{where}: the markers of table {name!r} are not one start/end pair; mend them")
     return text[:i] + block + text[j + len(end):]
 
 
@@ -164,7 +166,7 @@ def build(report: Path, docs: Path, declared: list, command: str = "fp-bench res
               "commands": commands(runs, experts)}
     text = report.read_text() if report.exists() else "# Results\n"
     for name, lines in tables.items():
-        text = fill(text, name, lines)
+        text = fill(text, name, lines, report)
     report.parent.mkdir(parents=True, exist_ok=True)
     tmp = report.with_name(report.name + ".tmp")
     tmp.write_text(text)

@@ -1,7 +1,7 @@
 """The stages of a results run and the types they share: a run, a matrix's settings and folders, the argv of each
-stage (the command lines its JSON records), and the stages: collect, train (resumable), evaluate, record, the
-scripted expert on the same episodes, the shipped checkpoint. Each runs a program of `commands` (the project
-CLIs' main(), or fakes in tests) and is skipped when its output exists.
+stage (the command lines its JSON records), and the stages: collect, train (resumable), evaluate, record, and the
+scripted expert on the same episodes. Each runs a program of `commands` (the project CLIs' main(), or fakes in
+tests) and is skipped when its output exists.
 """
 from __future__ import annotations
 
@@ -47,10 +47,20 @@ def parse_run(text: str, data=results_matrix) -> Run:
     return Run(parts[0], parts[1], int(seed))
 
 
-# What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each
-# means. The stages' own CLIs check the values (fp-train refuses --steps 0, for instance).
+def _check(s) -> None:
+    """Refuses what a stage would refuse only after the demos were collected."""
+    from flowpolicy.policy.config import ConsistencyConfig
+    bad = [k for k in ("steps", "batch_size", "n_points", "demos", "episodes", "eval_every", "threads")
+           if getattr(s, k) < 1] + [k for k in ("warmup", "rollout_episodes") if getattr(s, k) < 0]
+    if bad or not s.lr > 0 or not s.eval_seeds:
+        raise ValueError("bad settings: " + ", ".join(f"{k} {getattr(s, k)}" for k in bad or ("lr", "eval_seeds")))
+    ConsistencyConfig(delta_t=s.delta_t)     # the policy's own check of its range
+
+
+# What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.
 Settings = make_dataclass("Settings", [(k, type(v)) for k, v in results_matrix.SETTINGS.items()], frozen=True,
-                          namespace={"to_dict": lambda s: {**asdict(s), "eval_seeds": list(s.eval_seeds)}})
+                          namespace={"__post_init__": _check,
+                                     "to_dict": lambda s: {**asdict(s), "eval_seeds": list(s.eval_seeds)}})
 
 
 @dataclass(frozen=True)
@@ -169,8 +179,11 @@ def success(per_seed: dict, episodes: list[dict] | None = None) -> dict:
 
 
 def read_header(ckpt: Path) -> dict:
-    from flowpolicy.policy.checkpoint import read_header
-    return read_header(ckpt)[0]
+    from flowpolicy.policy.checkpoint import CheckpointError, read_header
+    try:
+        return read_header(ckpt)[0]
+    except CheckpointError as e:
+        raise ResultsError(f"{e}; move it away to redo it") from None
 
 
 FLOW_FIELDS = ("delta_t", "target", "prediction", "num_segments", "pair_limit")   # FlowPolicy's own settings
@@ -273,36 +286,3 @@ def ensure_expert(task: str, m: Matrix, commands: Commands, log) -> None:
         per_seed[str(seed)], n = summary["per_seed_success_rate"][str(seed)], n + summary["n_episodes"]
     write_json(path, {"task": task, "method": "expert", **success(per_seed), "episodes": n, "settings": s.to_dict(),
                       "commands": {"eval": [shell(EXPERT, a) for a in argvs]}})
-
-
-HALF_MIN_NUMEL = 4096   # weight tensors at least this large are stored as float16 in a shipped checkpoint
-
-
-def ship(run: Run, dest: Path, m: Matrix, commands: Commands, log) -> None:
-    """Exports a finished run's EMA weights alone to `dest` (the large ones as float16; the loader casts them
-    back), then scores the file with one history frame per call, as fp-serve + sim_worker see it."""
-    import copy
-
-    from flowpolicy.policy.checkpoint import load_checkpoint, save_checkpoint
-    rec = read_json(m.result(run))
-    if not dest.exists() or read_header(dest)["provenance"].get("source_sha256") != rec["checkpoint"]["sha256"]:
-        ck = load_checkpoint(m.ckpt(run))
-        half = copy.deepcopy(ck.policy)
-        for p in half.parameters():                     # normalizer statistics are buffers: they stay float32
-            if p.numel() >= HALF_MIN_NUMEL:
-                p.data = p.data.half()
-        prov = dict(ck.provenance, source_sha256=rec["checkpoint"]["sha256"], run=run.label, commands=rec["commands"],
-                    storage=f"float16 for weight tensors >= {HALF_MIN_NUMEL} elements",
-                    eval={k: rec[k] for k in ("success_per_seed", "episodes", "eval_seeds")})
-        save_checkpoint(dest, half, task=ck.task, obs_meta=ck.obs_meta, provenance=prov)
-        if dest.stat().st_size > 20 * 2**20:
-            dest.unlink()
-            raise ResultsError(f"{dest}: over the 20 MB limit for shipped checkpoints")
-        log(f"shipped {run.label} -> {dest} ({dest.stat().st_size / 2**20:.1f} MB)")
-    if rec.get("per_call", {}).get("shipped_sha256") != sha256(dest):
-        out = m.ckpt(run, ".eval-per-call.json")
-        argv = eval_argv(run, m.settings, dest, out) + ["--history", "per-call"]
-        summary = ensure_evaluated(dest, out, argv, commands, log)
-        rec["per_call"] = {**success(summary["per_seed_success_rate"], summary["episodes"]),
-                           "command": shell("fp-eval", argv), "ckpt": str(dest), "shipped_sha256": sha256(dest)}
-        write_json(m.result(run), rec)

@@ -84,10 +84,11 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     assert ckpt.stat().st_mtime_ns == before
 
 
-def test_override_replaces_options_in_place_and_appends_new_ones():
+def test_override_names_each_option_once_with_the_extra_value():
     base = ["--data", "d", "--steps", "1000", "--no-progress", "--resume"]
     assert probe.override(base, ["--steps", "4000", "--delta-t", "0.1", "--resume", "--lr", "-1"]) == \
-        ["--data", "d", "--steps", "4000", "--no-progress", "--resume", "--delta-t", "0.1", "--lr", "-1"]
+        ["--data", "d", "--no-progress", "--steps", "4000", "--delta-t", "0.1", "--resume", "--lr", "-1"]
+    assert probe.without(base, probe.OWN) == ["--steps", "1000", "--no-progress", "--resume"]
 
 
 def test_list_prints_the_recorded_probes(root, capsys):

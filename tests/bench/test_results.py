@@ -6,6 +6,8 @@ seed 1's fails, for the policy and the expert alike.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import re
 import types
@@ -82,9 +84,11 @@ def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("results")
     (root / "RESULTS.md").write_text("# Results\n\nWritten by people.\n\n<!-- fp-bench results: summary -->\nold\n"
                                      "<!-- end of fp-bench results: summary -->\n\nMore prose.\n")
-    fakes = Fakes()
-    assert results.main(_args(root, "--runs", RUN), commands=fakes) == 0
+    fakes, log = Fakes(), io.StringIO()
+    with contextlib.redirect_stdout(log):
+        assert results.main(_args(root, "--runs", RUN), commands=fakes) == 0
     (root / "calls.json").write_text(json.dumps(fakes.calls))
+    (root / "log.txt").write_text(log.getvalue())
     return root
 
 
@@ -92,9 +96,13 @@ def _record(root: Path) -> dict:
     return json.loads((root / "docs" / "door-open__flowpolicy__s0.json").read_text())
 
 
-def test_each_stage_runs_once_and_the_log_says_how_long_a_run_took(pipeline, capsys):
+def test_each_stage_runs_once_and_the_log_says_how_long_a_run_took(pipeline):
     assert json.loads((pipeline / "calls.json").read_text()) == \
         ["fp-collect", "fp-train", "fp-eval", EXPERT, EXPERT, "fp-eval"]     # the last: the shipped file, per call
+    log = (pipeline / "log.txt").read_text()
+    assert re.search(rf"^== {RUN} \(started \d\d:\d\d UTC\)$", log, re.M)
+    assert re.search(rf"^{RUN}: success 0.500 \+- 0.500 \(1/2\), \d+ s training, \d+\.\d min in all$", log, re.M)
+    assert f"  $ fp-train --data {pipeline}/work/data/door-open.zarr " in log      # each stage's command line
 
 
 def test_the_record_holds_the_figures_and_the_exact_commands(pipeline):
@@ -130,7 +138,7 @@ def test_the_report_fills_its_tables_and_keeps_the_prose(pipeline):
     assert text.startswith("# Results\n\nWritten by people.\n\n<!-- fp-bench results: summary -->\n| task |")
     assert "\nold\n" not in text and "-->\n\nMore prose.\n\n## The paper's protocol figure\n\n<!--" in text
     assert text.index("More prose.") < text.index("## Every run\n\n<!-- fp-bench results: runs -->")   # added last
-    assert "| door-open | 100.0 | pending | 50.0 |" not in text and "| door-open | 50.0 | pending | 50.0 |" in text
+    assert "| door-open | 50.0 | pending | 50.0 |" in text
     assert "| door-open | FlowPolicy (one-step) | 0 | 1 | 50.0 +- 50.0 (1/2) | 100 / 0 | 1.5 |" in text
     for r in results_matrix.RUNS[1:]:
         assert f"- `{parse_run(r).label}`: `fp-bench results --runs {parse_run(r).label}`" in text
@@ -150,7 +158,7 @@ def test_the_shipped_checkpoint_is_ema_only_with_provenance_and_its_served_figur
     from flowpolicy.policy.checkpoint import load_checkpoint, read_header
     header, tensors = read_header(pipeline / "ship" / "door-open.pt")
     assert tensors and all(k.startswith("ema/") for k in tensors)
-    assert {str(t.dtype) for t in tensors.values() if t.is_floating_point()} <= {"torch.float16", "torch.float32"}
+    assert {str(t.dtype) for t in tensors.values() if t.is_floating_point()} == {"torch.float16", "torch.float32"}
     rec = _record(pipeline)
     assert header["provenance"]["source_sha256"] == rec["checkpoint"]["sha256"] and header["provenance"]["run"] == RUN
     assert load_checkpoint(pipeline / "ship" / "door-open.pt").task == "door-open"
@@ -174,6 +182,14 @@ def test_a_checkpoint_from_other_settings_is_refused_in_one_line(pipeline, tmp_p
         assert results.main(_args(tmp_path, "--runs", RUN, *flags), commands=Fakes()) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "trained with other settings" in err[0] and says in err[0]
+
+
+def test_a_corrupt_checkpoint_is_one_clear_error(tmp_path, capsys):
+    (tmp_path / "work" / "door-open").mkdir(parents=True)
+    (tmp_path / "work" / "door-open" / "flowpolicy-s0.pt").write_bytes(b"not a checkpoint")
+    assert results.main(_args(tmp_path, "--runs", RUN), commands=Fakes()) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "flowpolicy-s0.pt" in err[0] and "move it away" in err[0]
 
 
 def test_a_second_process_skips_a_run_that_another_is_on(pipeline, tmp_path, capsys):
@@ -211,11 +227,22 @@ def exit_code(main, argv: list[str], **kw) -> int:
     (["--no-train-after", "25:00"], "--no-train-after"),
     (["--eval-seeds", "a"], "bad seed list"),
     (["--steps", "many"], "--steps"),
+    (["--steps", "0"], "bad settings: steps 0"),
+    (["--delta-t", "1.5"], "delta_t"),
 ])
 def test_bad_arguments_are_one_line_and_exit_2(tmp_path, argv, says, capsys):
     assert exit_code(results.main, ["--work", str(tmp_path), "--docs", str(tmp_path), "--list", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("fp-bench results: error: ") and says in err[0]
+
+
+def test_a_report_with_a_broken_marker_pair_is_refused_and_left_as_it_is(tmp_path, capsys):
+    report = tmp_path / "R.md"
+    report.write_text("# Results\n\n<!-- fp-bench results: summary -->\nprose that must not be lost\n")
+    assert results.main(["--docs", str(tmp_path / "d"), "--report", str(report), "--report-only"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "markers of table 'summary'" in err[0]
+    assert report.read_text().endswith("prose that must not be lost\n")
 
 
 @pytest.mark.parametrize("content, says", [("{not json", "not valid JSON"), ('{"task": "door-open"}', "no commands")])
