@@ -8,6 +8,11 @@
     data/full_state  (T, S)    float32   optional (Metaworld raw 39-D observation)
     meta/episode_ends (E,)     int64     cumulative exclusive episode ends
 Root attributes carry the recording metadata (task, camera, crop, point count, seed, versions).
+Other groups (fp-serve --record keeps its per-request record under record/) are not read here.
+
+A dataset is one such zarr, or a directory of them (fp-serve --record writes one per episode):
+read_dataset concatenates the directory's `*.zarr` in name order, which must share their shapes and
+the attributes training uses (task, observation).
 """
 from __future__ import annotations
 
@@ -98,6 +103,15 @@ class DatasetWriter:
         self.ends.append(start + n)
         self._write_ends()
 
+    def add_group(self, name: str, arrays: dict[str, np.ndarray]) -> None:
+        """Whole arrays under group `name` (not data/), compressed as the episode arrays are."""
+        group = self.root.require_group(name)
+        for key, value in arrays.items():
+            value = np.asarray(value)
+            chunks = (max(min(len(value), CHUNK_FRAMES), 1), *value.shape[1:]) if value.ndim else ()
+            group.create_array(key, shape=value.shape, dtype=value.dtype, chunks=chunks,
+                               compressors=self._compressor, overwrite=True)[...] = value
+
     def close(self) -> None:
         """Trims arrays to the last finished episode (a partial write of an interrupted one is dropped)."""
         end = self.ends[-1] if self.ends else 0
@@ -107,11 +121,77 @@ class DatasetWriter:
                 arr.resize((end, *arr.shape[1:]))
 
 
-def read_dataset(path: str | os.PathLike, load_optional: bool = False) -> ReplayData:
-    """Loads the arrays into memory and checks the layout; raises DatasetError with one clear line."""
+def is_zarr_group(path: Path) -> bool:
+    return (path / ".zgroup").is_file() or (path / "zarr.json").is_file()
+
+
+def episode_paths(path: str | os.PathLike) -> list[Path]:
+    """The zarrs of a directory of datasets in name order (a recording directory: oldest first).
+    Names starting with '.' (episodes still being written) are skipped."""
+    return sorted(p for p in Path(path).iterdir()
+                  if p.name.endswith(".zarr") and not p.name.startswith(".") and p.is_dir())
+
+
+def read_dataset(path: str | os.PathLike, load_optional: bool = False, *,
+                 only_successful: bool = False) -> ReplayData:
+    """Loads the arrays into memory and checks the layout; raises DatasetError with one clear line.
+
+    `path`: one zarr, or a directory of them (concatenated in name order). only_successful: keep
+    the zarrs whose attrs say success true (what fp-serve --record stores), DatasetError if none."""
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such dataset")
+    if path.is_dir() and not is_zarr_group(path):
+        parts = episode_paths(path)
+        if not parts:
+            raise DatasetError(f"{path}: neither a zarr dataset nor a directory of *.zarr datasets")
+        if only_successful:
+            parts = [p for p in parts if _attrs(p).get("success") is True]
+            if not parts:
+                raise DatasetError(f"{path}: none of its {len(episode_paths(path))} datasets has attrs success true")
+        return concatenate(path, [(p, _read_one(p, load_optional)) for p in parts])
+    data = _read_one(path, load_optional)
+    if only_successful and data.attrs.get("success") is not True:
+        raise DatasetError(f"{path}: its attrs do not say success true (success={data.attrs.get('success')!r})")
+    return data
+
+
+# Attributes training reads from the data: every part of a directory must agree on them.
+SHARED_ATTRS = ("task", "observation")
+_MISSING = object()
+
+
+def _attrs(path: Path) -> dict:
+    try:
+        return dict(zarr.open_group(str(path), mode="r").attrs)
+    except Exception as e:  # zarr raises several types for a non-zarr folder
+        raise DatasetError(f"{path}: not a zarr dataset ({type(e).__name__})") from None
+
+
+def concatenate(path: Path, parts: list[tuple[Path, ReplayData]]) -> ReplayData:
+    """One ReplayData of several datasets (in order); DatasetError when shapes or SHARED_ATTRS differ.
+    attrs: those every part has with the same value."""
+    (first_path, first), rest = parts[0], parts[1:]
+    for p, d in rest:
+        for key, arr in first.data.items():
+            if key in d.data and d.data[key].shape[1:] != arr.shape[1:]:
+                raise DatasetError(f"{path}: {p.name} has data/{key} frames of shape {d.data[key].shape[1:]}, "
+                                   f"{first_path.name} {arr.shape[1:]} (every dataset must share shapes)")
+        for key in SHARED_ATTRS:
+            a, b = first.attrs.get(key, _MISSING), d.attrs.get(key, _MISSING)
+            if a != b:
+                show = lambda v: "none" if v is _MISSING else repr(v)  # noqa: E731
+                raise DatasetError(f"{path}: {p.name} has attrs {key} {show(b)}, {first_path.name} {show(a)} "
+                                   "(every dataset must agree)")
+    keys = [k for k in first.data if all(k in d.data for _, d in rest)]
+    data = {k: np.concatenate([d.data[k] for _, d in parts]) for k in keys}
+    offsets = np.cumsum([0] + [d.n_frames for _, d in parts[:-1]])
+    ends = np.concatenate([d.episode_ends + off for (_, d), off in zip(parts, offsets)]).astype(np.int64)
+    attrs = {k: v for k, v in first.attrs.items() if all(d.attrs.get(k, _MISSING) == v for _, d in rest)}
+    return ReplayData(data=data, episode_ends=ends, attrs=attrs)
+
+
+def _read_one(path: Path, load_optional: bool) -> ReplayData:
     try:
         root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # zarr raises several types for a non-zarr folder

@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="DP3-layout zarr dataset (fp-collect output or imported)")
     p.add_argument("--out", required=True, help="checkpoint to write, e.g. door-open.pt")
+    p.add_argument("--only-successful", action="store_true",
+                   help="train on the episodes whose attrs say success true (a directory of fp-serve --record "
+                        "episodes: --data DIR)")
     p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
                    help="network size and its training defaults (below; default %(default)s)")
     p.add_argument("--method", default="flowpolicy", choices=["flowpolicy", "ddim"])
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
     try:
         if args.threads:
             torch.set_num_threads(args.threads)
-        data = read_dataset(args.data)
+        data = read_dataset(args.data, only_successful=args.only_successful)
         n_data_points = data.data["point_cloud"].shape[1]
         n_points = args.n_points or n_data_points
         if n_points > n_data_points:

@@ -78,3 +78,50 @@ def test_windows_and_edge_padding():
     assert idx[6].tolist() == [5, 5, 6, 7]  # never crosses into the previous episode
     assert idx.max() == 11 and idx[6:].min() == 5
     assert window_indices(np.array([5, 12]), spec, episodes=[1]).tolist() == idx[6:].tolist()
+
+
+def _write(path, rng, lengths, attrs, n=16):
+    w = DatasetWriter(path, attrs)
+    eps = [_episode(rng, length, n) for length in lengths]
+    for pc, st, ac in eps:
+        w.add_episode(pc, st, ac)
+    w.close()
+    return eps
+
+
+def test_a_directory_of_datasets_is_concatenated_in_name_order(tmp_path):
+    rng = np.random.default_rng(3)
+    meta = {"task": "door-open", "observation": {"n_points": 16}, "source": "fp-serve --record"}
+    b = _write(tmp_path / "b.zarr", rng, [4], {**meta, "success": False, "version": "v2"})
+    a = _write(tmp_path / "a.zarr", rng, [3, 5], {**meta, "success": True, "version": "v1"})
+    (tmp_path / ".c.zarr.tmp").mkdir()          # an episode still being written
+    (tmp_path / "notes.txt").write_text("not a dataset")
+    r = read_dataset(tmp_path)
+    assert list(r.episode_ends) == [3, 8, 12]
+    assert np.array_equal(r.data["action"], np.concatenate([e[2] for e in a + b]).astype(np.float32))
+    assert r.attrs == meta                       # what every part agrees on: success and version differ
+    ok = read_dataset(tmp_path, only_successful=True)
+    assert list(ok.episode_ends) == [3, 8] and ok.attrs["success"] is True
+
+
+def test_a_directory_whose_datasets_disagree_is_one_clear_line(tmp_path):
+    rng = np.random.default_rng(4)
+    _write(tmp_path / "shapes" / "a.zarr", rng, [3], {"task": "t"})
+    _write(tmp_path / "shapes" / "b.zarr", rng, [3], {"task": "t"}, n=8)
+    with pytest.raises(DatasetError, match=r"b.zarr has data/point_cloud frames of shape \(8, 6\), a.zarr \(16, 6\)"):
+        read_dataset(tmp_path / "shapes")
+    _write(tmp_path / "tasks" / "a.zarr", rng, [3], {"task": "door-open", "observation": {"n_points": 16}})
+    _write(tmp_path / "tasks" / "b.zarr", rng, [3], {"task": "drawer-open", "observation": {"n_points": 16}})
+    with pytest.raises(DatasetError, match="b.zarr has attrs task 'drawer-open', a.zarr 'door-open'"):
+        read_dataset(tmp_path / "tasks")
+    _write(tmp_path / "obs" / "a.zarr", rng, [3], {"task": "t", "observation": {"n_points": 16}})
+    _write(tmp_path / "obs" / "b.zarr", rng, [3], {"task": "t"})
+    with pytest.raises(DatasetError, match="b.zarr has attrs observation none"):
+        read_dataset(tmp_path / "obs")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="neither a zarr dataset nor a directory of"):
+        read_dataset(tmp_path / "empty")
+    with pytest.raises(DatasetError, match="none of its 2 datasets has attrs success true"):
+        read_dataset(tmp_path / "tasks", only_successful=True)
+    with pytest.raises(DatasetError, match="do not say success true"):
+        read_dataset(tmp_path / "tasks" / "a.zarr", only_successful=True)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+import zarr
 
 from flowpolicy.policy import train_cli
 from flowpolicy.policy.checkpoint import load_checkpoint
@@ -155,3 +156,26 @@ def test_schedule_and_batches():
     assert sorted(rows.tolist()) == list(range(40))  # one epoch covers every window once
     assert torch.equal(_batch_rows(7, 40, 8, 0), _batch_rows(7, 40, 8, 0))
     assert not np.array_equal(_batch_rows(5, 40, 8, 0).numpy(), _batch_rows(5, 40, 8, 1).numpy())
+
+
+def test_fp_train_on_a_directory_of_episodes_and_only_the_successful_ones(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    for i, success in enumerate([True, None, False, True]):
+        make_toy_dataset(rec / f"ep{i}.zarr", episodes=1, length=12, n_points=16, seed=i, task="door-open",
+                         observation={"n_points": 16})
+        zarr.open_group(str(rec / f"ep{i}.zarr"), mode="r+").attrs["success"] = success
+    out = tmp_path / "all.pt"
+    args = ["--out", str(out), "--preset", "tiny", "--steps", "2", "--batch-size", "4", "--no-progress"]
+    assert train_cli.main(["--data", str(rec), *args]) == 0
+    ck = load_checkpoint(out)
+    assert ck.task == "door-open" and ck.obs_meta == {"n_points": 16}
+    assert ck.provenance["data_hash"] == read_dataset(rec).content_hash()
+    assert train_cli.main(["--data", str(rec), "--only-successful", *args]) == 0
+    assert load_checkpoint(out).provenance["data_hash"] == read_dataset(rec, only_successful=True).content_hash()
+    assert read_dataset(rec, only_successful=True).n_episodes == 2
+    for i in (0, 3):
+        zarr.open_group(str(rec / f"ep{i}.zarr"), mode="r+").attrs["success"] = False
+    capsys.readouterr()
+    assert train_cli.main(["--data", str(rec), "--only-successful", *args]) == 2
+    assert "none of its 4 datasets has attrs success true" in capsys.readouterr().err
