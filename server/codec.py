@@ -21,7 +21,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from flowpolicy.server.errors import InvalidArgument
-from flowpolicy.server.requests import ActInput, ActResult, ObsSpec, resolve_model
+from flowpolicy.server.requests import ActInput, ActResult, ObsSpec, resolve_model, split_version
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1.spec import ModelSpec
 
@@ -67,7 +67,15 @@ def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActI
         raise InvalidArgument("request_id", "a non-empty string", "empty")
     if len(msg.request_id) > MAX_REQUEST_ID_CHARS:
         raise InvalidArgument("request_id", f"at most {MAX_REQUEST_ID_CHARS} characters", f"{len(msg.request_id)}")
-    model = resolve_model(msg.model, specs)
+    name, version = split_version(msg.model)
+    model = resolve_model(name, specs)
+    if msg.timeout_ms > MAX_TIMEOUT_MS:
+        raise InvalidArgument("timeout_ms", f"at most {MAX_TIMEOUT_MS} (0 = none)", str(msg.timeout_ms))
+    if msg.HasField("episode_end"):
+        end = msg.episode_end
+        return ActInput(request_id=msg.request_id, model=model, points=None, agent_pos=None, reset=False,
+                        timeout_s=None, noise_seed=None, version=version, episode_end=True,
+                        success=bool(end.success) if end.HasField("success") else None)
     spec = specs[model]
     if not msg.HasField("observation"):
         raise InvalidArgument("observation", "an Observation message", "none")
@@ -78,8 +86,6 @@ def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActI
         raise InvalidArgument("observation.agent_pos", f"a Tensor of shape ({spec.state_dim},)", "none")
     points = decode_tensor(obs.points, "observation.points", (int(spec.n_points), 3))
     agent_pos = decode_tensor(obs.agent_pos, "observation.agent_pos", (int(spec.state_dim),))
-    if msg.timeout_ms > MAX_TIMEOUT_MS:
-        raise InvalidArgument("timeout_ms", f"at most {MAX_TIMEOUT_MS} (0 = none)", str(msg.timeout_ms))
     return ActInput(
         request_id=msg.request_id,
         model=model,
@@ -89,6 +95,7 @@ def decode_act_request(msg: pb.ActRequest, specs: Mapping[str, ObsSpec]) -> ActI
         timeout_s=msg.timeout_ms / 1000.0 if msg.timeout_ms else None,
         noise_seed=int(msg.noise_seed) if msg.HasField("noise_seed") else None,
         observe_only=bool(msg.observe_only),
+        version=version,
     )
 
 
@@ -126,7 +133,7 @@ def model_info(s: ModelSpec) -> pb.ModelInfo:
         n_obs_steps=s.n_obs_steps, n_action_steps=s.n_action_steps, executed_steps=s.executed_steps,
         horizon=s.horizon, method=s.method, version=s.version, device=s.device, task=s.task,
         obs_meta_json=json.dumps(s.obs_meta, sort_keys=True), max_batch_size=s.max_batch_size,
-        max_request_bytes=s.max_request_bytes)
+        max_request_bytes=s.max_request_bytes, current=s.current, pinned=s.pinned)
 
 
 def _fmt_shape(shape: tuple[int, ...]) -> str:

@@ -1,17 +1,22 @@
-"""Transport-agnostic inference engine: served models, per-stream histories, batched submit.
+"""Transport-agnostic inference engine: served model versions, per-stream episodes, batched submit.
 
 A transport (the gRPC servicer, a zenoh bridge) does, per stream:
     sid = engine.open_stream()
     result = await engine.submit(sid, codec.decode_act_request(msg, engine.obs_specs), received=t)
     ...
-    engine.close_stream(sid)        # always, however the stream ended: frees its histories
+    engine.close_stream(sid)        # always, however the stream ended: frees its episodes
 `submit` takes and returns the engine's own types (server/requests.py) and raises a `ServingError`
-(a status name + one line) for a failed request and never anything else for a request's fault. A pipelining transport calls the synchronous `enqueue`
-instead and awaits the returned ticket's future later (`abandon(ticket)` if it stops waiting).
-All calls happen on the event loop thread; the forward passes run on each model's batcher thread,
-which hands each finished batch back to the loop in one `call_soon_threadsafe`, where the batch's
-futures are resolved together. A request with a deadline has a loop timer that answers it
-DEADLINE_EXCEEDED at that deadline and takes it out of its batcher's queue.
+(a status name + one line) for a failed request and never anything else for a request's fault. A
+pipelining transport calls the synchronous `enqueue` instead and awaits the returned ticket's future
+later (`abandon(ticket)` if it stops waiting). All calls happen on the event loop thread; the forward
+passes run on each model version's batcher thread, which hands each finished batch back to the loop
+in one `call_soon_threadsafe`, where the batch's futures are resolved together. A request with a
+deadline has a loop timer that answers it DEADLINE_EXCEEDED at that deadline and takes it out of its
+batcher's queue.
+
+Each stream's episodes (server/episodes.py) hold one model version each from start to end
+(server/registry.py), so a new version serves new episodes only; with a recorder, each episode is
+recorded (server/recorder.py).
 
 History rule: a request refused before it is queued (bad input, unknown model, queue full,
 shutting down) leaves the stream's history untouched; a queued request counts as seen even if
@@ -21,20 +26,20 @@ it then expires (DEADLINE_EXCEEDED).
 from __future__ import annotations
 
 import asyncio
-import itertools
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from flowpolicy.policy.history import ObservationHistory
 from flowpolicy.server.batcher import DynamicBatcher
-from flowpolicy.server.tickets import Ticket
+from flowpolicy.server.episodes import Episodes
 from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted, Unavailable
 from flowpolicy.server.metrics import ServerMetrics
 from flowpolicy.server.models import Payload, ServedModel
-from flowpolicy.server.requests import ActInput, ActResult, resolve_model
+from flowpolicy.server.registry import Registry, Version
+from flowpolicy.server.requests import ActInput, ActResult, resolve_model, split_version
+from flowpolicy.server.tickets import Ticket
 from flowpolicy.v1.spec import ModelSpec
 
 
@@ -48,49 +53,40 @@ class BatchingOptions:
     inline_max_s: float = 0.0
 
 
-@dataclass
-class _Stream:
-    histories: dict[str, ObservationHistory] = field(default_factory=dict)
-
-
 class _Request:
     """What the engine keeps of a queued request (Ticket.context)."""
 
-    __slots__ = ("request_id", "model", "version", "received", "history_reset", "finished")
+    __slots__ = ("request_id", "model", "version", "batcher", "key", "received", "history_reset", "finished")
 
-    def __init__(self, request_id: str, model: str, version: str, received: float, history_reset: bool):
-        self.request_id, self.model, self.version = request_id, model, version
-        self.received, self.history_reset, self.finished = received, history_reset, False
+    def __init__(self, request_id: str, v: Version, key: tuple, received: float, history_reset: bool):
+        self.request_id, self.model, self.version, self.batcher = request_id, v.name, v.version, v.batcher
+        self.key, self.received, self.history_reset, self.finished = key, received, history_reset, False
 
 
 class Engine:
     def __init__(self, models: Mapping[str, ServedModel], options: BatchingOptions = BatchingOptions(),
-                 metrics: ServerMetrics | None = None):
+                 metrics: ServerMetrics | None = None, recorder=None):
         if not models:
             raise ValueError("an engine needs at least one model")
-        self.models = dict(models)
         self.options = options
         self.metrics = metrics
-        self.obs_specs = {name: m.spec for name, m in self.models.items()}
-        self.batchers = {
-            name: DynamicBatcher(
-                m.run_batch, max_batch_size=options.max_batch_size, max_delay_s=options.max_delay_s,
-                max_queue=options.max_queue, name=name,
-                on_batch=metrics.batch_hook(name) if metrics else None, deliver=self._deliver,
-                inline_max_s=options.inline_max_s)
-            for name, m in self.models.items()
-        }
-        if metrics:
-            for name, b in self.batchers.items():
-                metrics.track_queue(name, b)
-                metrics.set_model_info(self.models[name].description)
+        self.registry = Registry(self._make_batcher, on_change=self._model_changed, on_retire=self._retired)
+        self.obs_specs = self.registry.specs  # name -> spec requests are decoded against (kept up to date)
+        for m in models.values():
+            self.registry.add(m)
+        self.episodes = Episodes(self.registry, recorder, metrics)
         self._loop: asyncio.AbstractEventLoop | None = None  # the loop the requests come from
-        self._streams: dict[int, _Stream] = {}
-        self._ids = itertools.count(1)
         self._in_flight = 0
         self._idle = asyncio.Event()
         self._idle.set()
         self.draining = False
+
+    def _make_batcher(self, m: ServedModel) -> DynamicBatcher:
+        o = self.options
+        return DynamicBatcher(
+            m.run_batch, max_batch_size=o.max_batch_size, max_delay_s=o.max_delay_s, max_queue=o.max_queue,
+            name=m.name, on_batch=self.metrics.batch_hook(m.name) if self.metrics else None,
+            deliver=self._deliver, inline_max_s=o.inline_max_s)
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -98,8 +94,7 @@ class Engine:
             self._bind_loop()
         except RuntimeError:  # started outside a loop: bound at the first request
             pass
-        for b in self.batchers.values():
-            b.start()
+        self.registry.start()
 
     def begin_drain(self) -> None:
         """Refuse new requests (UNAVAILABLE); in-flight ones still complete."""
@@ -114,29 +109,55 @@ class Engine:
             return False
 
     def stop(self, timeout: float | None = 5.0) -> None:
-        for b in self.batchers.values():
-            b.stop(drain=False, timeout=timeout)
+        self.episodes.close_all()
+        self.registry.stop(timeout)
 
     # ---- models ------------------------------------------------------------------------------
+    @property
+    def models(self) -> dict[str, ServedModel]:
+        """name -> the ServedModel new episodes of that name get."""
+        return {n: self.registry.current(n).model for n in self.registry.names()}
+
+    @property
+    def batchers(self) -> dict[str, DynamicBatcher]:
+        return {n: self.registry.current(n).batcher for n in self.registry.names()}
+
+    def add_model(self, model: ServedModel) -> ModelSpec:
+        """Serve a loaded, warmed-up model: new episodes of its name get it (SpecChanged if its shapes differ)."""
+        v, _ = self.registry.add(model)
+        return self.registry.describe(v)
+
     def describe(self, name: str = "") -> ModelSpec:
-        """A model's description; '' means the only model (NotFound / InvalidArgument otherwise)."""
-        return self.models[resolve_model(name, self.obs_specs)].description
+        """A model's current version ('' = the only model; NAME@VERSION = that version)."""
+        name, version = split_version(name)
+        return self.registry.describe(self.registry.choose(resolve_model(name, self.obs_specs), version))
 
     def descriptions(self) -> list[ModelSpec]:
-        return [m.description for m in self.models.values()]
+        """Every loaded version (ModelSpec.current marks those new episodes get)."""
+        return [self.registry.describe(v) for v in self.registry.versions()]
 
-    # ---- streams -----------------------------------------------------------------------------
+    def _model_changed(self, name: str) -> None:
+        if self.metrics:
+            for v in self.registry.versions():
+                if v.name == name:
+                    self.metrics.set_model_info(self.registry.describe(v))
+            self.metrics.track_queue(name, lambda n=name: sum(v.batcher.depth for v in self.registry.versions()
+                                                                 if v.name == n), self.options.max_queue)
+
+    def _retired(self, v: Version) -> None:
+        if self.metrics:
+            self.metrics.drop_model_info(v.model.description)
+
+    # ---- streams and episodes ----------------------------------------------------------------
     def open_stream(self) -> int:
-        sid = next(self._ids)
-        self._streams[sid] = _Stream()
-        return sid
+        return self.episodes.open()
 
     def close_stream(self, sid: int) -> None:
-        self._streams.pop(sid, None)
+        self.episodes.close(sid)
 
     @property
     def stream_count(self) -> int:
-        return len(self._streams)
+        return len(self.episodes)
 
     @property
     def in_flight(self) -> int:
@@ -145,53 +166,57 @@ class Engine:
 
     def enqueue(self, sid: int, inp: ActInput, *, received: float | None = None,
                 deadline: float | None = None) -> Ticket | ActResult:
-        """The synchronous half of a request: history, admission, queueing (on the event loop).
+        """The synchronous half of a request: episode, history, admission, queueing (on the event loop).
 
-        -> an ActResult at once (observe-only, or computed inline), or the queued Ticket, whose
-        `future` (an asyncio future) resolves to an ActResult or raises a ServingError; a transport
-        that stops waiting for it calls `abandon(ticket)`. Raises ServingError for a request refused before it is queued.
-        received: time.monotonic() when the transport got the message (default: now); the request's
-        timeout_s counts from it. deadline: an extra monotonic deadline (e.g. the stream's own).
+        -> an ActResult at once (observe-only, episode end, or computed inline), or the queued Ticket,
+        whose `future` (an asyncio future) resolves to an ActResult or raises a ServingError; a
+        transport that stops waiting for it calls `abandon(ticket)`. Raises ServingError for a request
+        refused before it is queued. received: time.monotonic() when the transport got the message
+        (default: now); the request's timeout_s counts from it. deadline: an extra monotonic deadline.
         """
         received = time.monotonic() if received is None else received
         if self.draining:
             raise Unavailable("server is shutting down; reconnect to another replica")
-        stream = self._streams.get(sid)
-        if stream is None:
-            raise Unavailable("stream is closed")
         name = inp.model
-        model = self.models[name]
-        batcher = self.batchers[name]
+        ep = self.episodes.get(sid, name)
+        if inp.episode_end:
+            version = ep.version.version if ep else ""
+            self.episodes.end(sid, name, inp.success)
+            return ActResult(request_id=inp.request_id, model=name, version=version,
+                             actions=np.zeros((0, 0), np.float32), queue_wait_s=0.0, compute_s=0.0,
+                             server_s=time.monotonic() - received, batch_size=0, history_reset=False,
+                             observe_only=True)
+        reset = (ep is None or inp.reset or len(ep.history) == 0
+                 or (inp.version is not None and inp.version != ep.version.version))
+        v = self.registry.choose(name, inp.version) if reset else ep.version
+        batcher = v.batcher
         if batcher.depth >= batcher.max_queue:  # checked before touching the history (see module doc)
             raise ResourceExhausted(f"model {name}: queue full ({batcher.max_queue} requests waiting); "
                                     "retry later")
-        hist = stream.histories.get(name)
-        reset = hist is None or inp.reset or len(hist) == 0
-        if hist is None:
-            hist = stream.histories[name] = ObservationHistory(model.spec.n_obs_steps)
         if reset:
-            hist.reset()
-        hist.push(inp.points, inp.agent_pos)
-        version = model.description.version
+            ep = self.episodes.start(sid, name, v)
+        ep.history.push(inp.points, inp.agent_pos)
+        key = (sid, name)
+        self.episodes.record_frame(key, v, inp)
         if inp.observe_only:
             return ActResult(
-                request_id=inp.request_id, model=name, version=version,
-                actions=np.zeros((0, model.spec.action_dim), np.float32), queue_wait_s=0.0, compute_s=0.0,
+                request_id=inp.request_id, model=name, version=v.version,
+                actions=np.zeros((0, v.model.spec.action_dim), np.float32), queue_wait_s=0.0, compute_s=0.0,
                 server_s=time.monotonic() - received, batch_size=0, history_reset=reset, observe_only=True)
         if inp.timeout_s is not None:
             req_deadline = received + inp.timeout_s
             deadline = req_deadline if deadline is None else min(deadline, req_deadline)
-        points, agent_pos = hist.frames()  # the read-only frames themselves; the worker copies them once
+        points, agent_pos = ep.history.frames()  # the read-only frames themselves; the worker copies them once
         payload = Payload(points, agent_pos, inp.noise_seed)
         done = batcher.run_inline(payload)  # idle worker, short pass: no thread hand-off at all
         if done is not None:
             actions, info = done
-            return ActResult(
-                request_id=inp.request_id, model=name, version=version, actions=actions, queue_wait_s=0.0,
-                compute_s=info.compute_s, server_s=time.monotonic() - received, batch_size=1, history_reset=reset)
+            return self.episodes.record_result(key, ActResult(
+                request_id=inp.request_id, model=name, version=v.version, actions=actions, queue_wait_s=0.0,
+                compute_s=info.compute_s, server_s=time.monotonic() - received, batch_size=1, history_reset=reset))
         loop = self._loop or self._bind_loop()
         ticket = batcher.submit(payload, deadline, loop.create_future())
-        ticket.context = _Request(inp.request_id, name, version, received, reset)
+        ticket.context = _Request(inp.request_id, v, key, received, reset)
         if deadline is not None:  # answered at its deadline even while the worker is busy
             ticket.timer = loop.call_at(deadline, self._expire, ticket)
         self._in_flight += 1
@@ -200,7 +225,7 @@ class Engine:
 
     async def submit(self, sid: int, inp: ActInput, *, received: float | None = None,
                      deadline: float | None = None) -> ActResult:
-        """One request through its stream's history and its model's batcher (see `enqueue`)."""
+        """One request through its stream's episode and its model version's batcher (see `enqueue`)."""
         ticket = self.enqueue(sid, inp, received=received, deadline=deadline)
         if isinstance(ticket, ActResult):
             return ticket
@@ -213,7 +238,7 @@ class Engine:
     def abandon(self, ticket: Ticket) -> None:
         """Nobody waits for this request any more (its stream is gone): a queued one leaves the queue
         and its capacity count now and is never computed."""
-        self.batchers[ticket.context.model].discard(ticket)
+        ticket.context.batcher.discard(ticket)
         if not ticket.future.done():
             ticket.future.cancel()
         self._finish(ticket)
@@ -241,10 +266,10 @@ class Engine:
                 else:
                     actions, info = out
                     c = t.context
-                    fut.set_result(ActResult(
+                    fut.set_result(self.episodes.record_result(c.key, ActResult(
                         request_id=c.request_id, model=c.model, version=c.version, actions=actions,
                         queue_wait_s=info.queue_wait_s, compute_s=info.compute_s, server_s=now - c.received,
-                        batch_size=info.batch_size, history_reset=c.history_reset))
+                        batch_size=info.batch_size, history_reset=c.history_reset)))
             self._finish(t)
 
     def _expire(self, ticket: Ticket) -> None:
@@ -254,7 +279,7 @@ class Engine:
         if ticket.future.done():
             return
         c = ticket.context
-        self.batchers[c.model].discard(ticket)
+        c.batcher.discard(ticket)
         waited_ms = (time.monotonic() - c.received) * 1e3
         ticket.future.set_exception(DeadlineExceeded(
             f"model {c.model}: no result within the deadline ({waited_ms:.0f} ms after arrival)"))

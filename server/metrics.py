@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 if TYPE_CHECKING:
-    from flowpolicy.server.batcher import DynamicBatcher
     from flowpolicy.v1.spec import ModelSpec
 
 LATENCY_BUCKETS = (0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01,
@@ -51,8 +50,14 @@ class ServerMetrics:
             "flowpolicy_requests_too_large_total", "Act requests refused for exceeding --max-request-bytes",
             ["transport"], registry=r)
         self.model_info = Gauge(
-            "flowpolicy_model_info", "Served model (value 1)", ["model", "version", "method", "device", "task"],
-            registry=r)
+            "flowpolicy_model_info", "Loaded model version: 1 if new episodes get it, 0 if it only finishes "
+            "running ones", ["model", "version", "method", "device", "task"], registry=r)
+        self.episodes = Counter(
+            "flowpolicy_episodes_total", "Episodes started, by the model version that serves them",
+            ["model", "version"], registry=r)
+        self.model_loads = Counter(
+            "flowpolicy_model_loads_total", "Checkpoints loaded while serving (models directory, AdminService), "
+            "by result: loaded or refused", ["model", "result"], registry=r)
         self._http = None
         self._http_thread: threading.Thread | None = None
         self._models: list[str] = []
@@ -60,19 +65,34 @@ class ServerMetrics:
 
     # ---- wiring ------------------------------------------------------------------------------
     def set_model_info(self, d: "ModelSpec") -> None:
-        self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1)
-        self._models.append(d.name)
-        for transport in self._transports:
-            self._baseline(d.name, transport)
+        self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1 if d.current else 0)
+        if d.name not in self._models:
+            self._models.append(d.name)
+            for transport in self._transports:
+                self._baseline(d.name, transport)
+
+    def drop_model_info(self, d: "ModelSpec") -> None:
+        """A version was unloaded: its info series goes away."""
+        try:
+            self.model_info.remove(d.name, d.version, d.method, d.device, d.task)
+        except KeyError:
+            pass
+
+    def episode_started(self, model: str, version: str) -> None:
+        self.episodes.labels(model, version).inc()
+
+    def model_load(self, model: str, loaded: bool) -> None:
+        self.model_loads.labels(model, "loaded" if loaded else "refused").inc()
 
     def _baseline(self, model: str, transport: str) -> None:
         """Series present from the start, so that rate() has a zero baseline."""
         self.requests.labels(model, "OK", transport)
         self.request_duration.labels(model, transport)
 
-    def track_queue(self, model: str, batcher: "DynamicBatcher") -> None:
-        self.queue_depth.labels(model).set_function(lambda: batcher.depth)
-        self.queue_capacity.labels(model).set(batcher.max_queue)
+    def track_queue(self, model: str, depth: Callable[[], int], capacity: int) -> None:
+        """depth(): requests waiting for the model, over all its loaded versions."""
+        self.queue_depth.labels(model).set_function(depth)
+        self.queue_capacity.labels(model).set(capacity)
 
     def batch_hook(self, model: str) -> Callable[[int, float, Sequence[float]], None]:
         """The batcher's on_batch callback for one model."""

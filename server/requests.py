@@ -24,16 +24,20 @@ class ObsSpec(Protocol):
 
 @dataclass(frozen=True)
 class ActInput:
-    """One validated Act request: points (N, 3) and agent_pos (Ds,) float32, read-only views."""
+    """One validated Act request: points (N, 3) and agent_pos (Ds,) float32, read-only views (None for
+    an episode end). version: the version a NAME@VERSION request pins for the episode it starts."""
 
     request_id: str
     model: str
-    points: np.ndarray
-    agent_pos: np.ndarray
+    points: np.ndarray | None
+    agent_pos: np.ndarray | None
     reset: bool
     timeout_s: float | None
     noise_seed: int | None
     observe_only: bool = False
+    version: str | None = None
+    episode_end: bool = False
+    success: bool | None = None  # an episode end's outcome (None: the client does not know)
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,8 @@ class ActResult:
 
 def resolve_model(name: str, specs: Mapping[str, ObsSpec]) -> str:
     """The served model a request addresses: its name, or the only model when name is empty."""
+    if "@" in name:
+        raise InvalidArgument("model", "NAME or NAME@VERSION", repr(clip(name)))
     if name:
         if name not in specs:
             raise NotFound(f"model: no model named {clip(name)!r}; served: {', '.join(sorted(specs))}")
@@ -69,8 +75,17 @@ def resolve_model(name: str, specs: Mapping[str, ObsSpec]) -> str:
     raise InvalidArgument("model", f"one of {', '.join(sorted(specs))} (several models are served)", "empty")
 
 
+def split_version(model: str) -> tuple[str, str | None]:
+    """ActRequest.model 'NAME' or 'NAME@VERSION' -> (NAME, VERSION or None)."""
+    name, at, version = model.partition("@")
+    if at and not version:
+        raise InvalidArgument("model", "NAME or NAME@VERSION", repr(clip(model)))
+    return name, version or None
+
+
 def model_label(name: str, specs: Mapping[str, ObsSpec]) -> str | None:
     """The served model a request addresses, if any, as a metric label (never an arbitrary client string)."""
+    name = name.partition("@")[0]
     if name in specs:
         return name
     if not name and len(specs) == 1:

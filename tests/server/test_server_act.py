@@ -39,7 +39,7 @@ def test_health_serving_and_reflection_lists_the_service(server):
     from google.protobuf import descriptor_pb2
     files = [descriptor_pb2.FileDescriptorProto.FromString(b)
              for b in described.file_descriptor_response.file_descriptor_proto]
-    assert any(f.package == "flowpolicy.v1" and [s.name for s in f.service] == ["PolicyService"] for f in files)
+    assert any(f.package == "flowpolicy.v1" and "PolicyService" in [s.name for s in f.service] for f in files)
 
 
 def test_list_models_and_model_info(server, tiny_model):

@@ -29,6 +29,8 @@ class ModelSpec:
     obs_meta: dict = field(default_factory=dict)  # the training data's pipeline settings (camera, crop, ...)
     max_batch_size: int = 0
     max_request_bytes: int = 0  # largest ActRequest the server accepts (0: not stated)
+    current: bool = True   # new episodes of this name get this version
+    pinned: bool = False   # an operator chose it (fp-serve's AdminService PinModel)
 
     @classmethod
     def from_policy(cls, spec, *, name: str, task: str = "", obs_meta: dict | None = None, **served) -> "ModelSpec":
