@@ -39,6 +39,7 @@ from flowpolicy.v1 import policy_pb2 as pb
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name  # flowpolicy.v1.PolicyService
+ADMIN_SERVICE_NAME = pb.DESCRIPTOR.services_by_name["AdminService"].full_name
 
 
 class ServeError(RuntimeError):
@@ -65,6 +66,11 @@ class ServeOptions:
     zenoh_config: str | None = None      # a zenoh JSON5 config file (auth, TLS, scouting, ...)
     # Largest ActRequest served; larger ones get INVALID_ARGUMENT in their stream (servicer docstring).
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
+    admin_tokens: tuple[str, ...] = ()   # AdminService is served only with these (its own tokens)
+    models_dir: str | None = None        # followed while serving (server/models_dir.py)
+    models_poll_s: float = 1.0
+    record_dir: str | None = None        # episodes recorded here (server/recorder.py)
+    record_max_bytes: int = 10 * 2**30
 
     @property
     def zenoh(self) -> bool:
@@ -130,9 +136,14 @@ def is_loopback(host: str) -> bool:
 
 
 class PolicyServer:
-    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions()):
+    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions(), *,
+                 loader=None, loaded_from_dir: Mapping[str, Path] | None = None):
+        """loader(path, name) -> ServedModel: how --models-dir and AdminService load while serving."""
         self.options = options
         self.models = dict(models)
+        self.loader, self.loaded_from_dir = loader, dict(loaded_from_dir or {})
+        self.recorder = None
+        self.models_dir = None  # server/models_dir.py ModelsDir when following a directory
         self.metrics = ServerMetrics()
         self.port: int | None = None
         self.metrics_port: int | None = None
@@ -145,9 +156,14 @@ class PolicyServer:
     async def start(self) -> None:
         opts = self.options
         creds = server_credentials(opts)  # before binding anything: bad files fail fast
-        self.engine = Engine(self.models, opts.batching, self.metrics)
+        if opts.record_dir:
+            from flowpolicy.server.recorder import EpisodeRecorder
+            self.recorder = EpisodeRecorder(Path(opts.record_dir), opts.record_max_bytes)
+        self.engine = Engine(self.models, opts.batching, self.metrics, self.recorder)
         self.servicer = PolicyServicer(self.engine, self.metrics, opts.max_request_bytes)
-        interceptors = [BearerTokenInterceptor(list(opts.auth_tokens))] if opts.auth_tokens else []
+        admin = {ADMIN_SERVICE_NAME: list(opts.admin_tokens)} if opts.admin_tokens else None
+        interceptors = ([BearerTokenInterceptor(list(opts.auth_tokens), admin)]
+                        if opts.auth_tokens or opts.admin_tokens else [])
         server_options = [
             ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
             ("grpc.keepalive_time_ms", 30_000),  # find clients that vanished without closing TCP
@@ -161,6 +177,9 @@ class PolicyServer:
             server_options.append(("grpc.max_connection_age_ms", max(1, int(opts.max_connection_age_s * 1e3))))
         self._server = grpc.aio.server(interceptors=interceptors, options=server_options)
         add_to_server(self.servicer, self._server, opts.max_request_bytes)
+        if opts.admin_tokens:
+            from flowpolicy.server.admin import AdminServicer, add_admin_to_server
+            add_admin_to_server(AdminServicer(self.engine, self.loader, self.metrics), self._server)
         self._health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self._health, self._server)
         reflection.enable_server_reflection(
@@ -197,6 +216,11 @@ class PolicyServer:
             self.engine.stop()
             self.metrics.close()
             raise
+        if opts.models_dir:
+            from flowpolicy.server.models_dir import ModelsDir
+            self.models_dir = ModelsDir(Path(opts.models_dir), self.engine, self.loader, metrics=self.metrics,
+                                        poll_s=opts.models_poll_s)
+            self.models_dir.watch(self.loaded_from_dir)
         for service in ("", SERVICE_NAME):
             await self._health.set(service, health_pb2.HealthCheckResponse.SERVING)
         log.info("serving %s on %s:%d", ", ".join(self.models), opts.host, self.port)
@@ -208,6 +232,8 @@ class PolicyServer:
             return True
         t0 = time.monotonic()
         await self._health.enter_graceful_shutdown()  # NOT_SERVING for every service, watchers told
+        if self.models_dir is not None:
+            await self.models_dir.close()
         self.engine.begin_drain()
         self.servicer.begin_drain()
         drained = await self.engine.wait_idle(grace)  # zenoh queries go through the engine too
@@ -216,6 +242,8 @@ class PolicyServer:
             self.zenoh = None
         await self._server.stop(max(0.0, grace - (time.monotonic() - t0)))
         self.engine.stop()
+        if self.recorder is not None:
+            self.recorder.close()
         self.metrics.close()
         self._server = None
         return drained
@@ -228,8 +256,8 @@ class PolicyServer:
 class BackgroundServer:
     """A PolicyServer on its own event-loop thread: `with BackgroundServer(models, opts) as s:`."""
 
-    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions()):
-        self.server = PolicyServer(models, options)
+    def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions(), **kw):
+        self.server = PolicyServer(models, options, **kw)
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="policy-server", daemon=True)
 

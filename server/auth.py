@@ -1,7 +1,8 @@
 """Bearer-token authentication for the gRPC server.
 
 Every RPC must carry `authorization: Bearer <token>` metadata, except the standard health
-service, which stays open for load-balancer and Kubernetes probes. Rejected calls end with
+service, which stays open for load-balancer and Kubernetes probes. A service can have tokens of its
+own (the AdminService: a robot's token cannot change models); the others share the general ones. Rejected calls end with
 UNAUTHENTICATED before reaching the servicer. Tokens are compared in constant time. Send tokens
 only over TLS outside loopback: metadata is plain text on an insecure channel.
 """
@@ -40,12 +41,19 @@ def read_tokens(path: str | Path) -> list[str]:
 
 
 class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
-    def __init__(self, tokens: list[str]):
-        if not tokens:
+    def __init__(self, tokens: list[str], per_service: dict[str, list[str]] | None = None):
+        """tokens: for every service not in per_service ([]: those are open); per_service: full service
+        name ("flowpolicy.v1.AdminService") -> the only tokens that service accepts."""
+        if not tokens and not per_service:
             raise ValueError("BearerTokenInterceptor needs at least one token")
         self._tokens = [t.encode() for t in tokens]
+        self._per_service = {k: [t.encode() for t in v] for k, v in (per_service or {}).items()}
 
-    def _authorized(self, metadata) -> bool:
+    def _tokens_for(self, method: str) -> list[bytes]:
+        service = method.split("/")[1] if method.count("/") >= 2 else ""
+        return self._per_service.get(service, self._tokens)
+
+    def _authorized(self, metadata, tokens: list[bytes]) -> bool:
         for key, value in metadata or ():
             if key != "authorization":
                 continue
@@ -56,7 +64,7 @@ class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
             given = token.strip().encode()
             # Check every token (no early exit) so timing does not reveal which one matched.
             ok = False
-            for t in self._tokens:
+            for t in tokens:
                 ok |= hmac.compare_digest(given, t)
             return ok
         return False
@@ -67,7 +75,10 @@ class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
         details: grpc.HandlerCallDetails,
     ) -> grpc.RpcMethodHandler:
         handler = await continuation(details)
-        if handler is None or details.method.startswith(OPEN_PREFIXES) or self._authorized(details.invocation_metadata):
+        if handler is None or details.method.startswith(OPEN_PREFIXES):
+            return handler
+        tokens = self._tokens_for(details.method)
+        if not tokens or self._authorized(details.invocation_metadata, tokens):
             return handler
         return _deny_like(handler)
 

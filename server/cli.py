@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import logging
 import os
-import re
 import signal
 import sys
 from pathlib import Path
@@ -24,10 +24,10 @@ from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions
 from flowpolicy.server.models import BACKENDS
+from flowpolicy.server.registry import MODEL_NAME
 from flowpolicy.user_errors import fail
 
 log = logging.getLogger("fp-serve")
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 MAX_REQUEST_BYTES_LIMIT = 1 << 30  # the transport limit above it must stay within gRPC's int32
 
 
@@ -51,8 +51,19 @@ def _non_negative_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fp-serve", description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", action="append", required=True, metavar="PATH[=NAME]",
+    p.add_argument("--ckpt", action="append", default=[], metavar="PATH[=NAME]",
                    help="checkpoint to serve (repeatable); the model name defaults to the file stem")
+    p.add_argument("--models-dir", metavar="DIR",
+                   help="also serve every NAME.pt in DIR and follow it while serving: a new or changed file is "
+                        "loaded and serves new episodes, a removed one drains (write files elsewhere, then "
+                        "rename them into DIR)")
+    p.add_argument("--models-poll-s", type=_non_negative_float, default=1.0, help="seconds between looks at --models-dir")
+    p.add_argument("--record", metavar="DIR", help="record every finished episode (observations, served actions, "
+                   "timings, model version) as a DP3 zarr in DIR; fp-train --data DIR trains on it (off by default)")
+    p.add_argument("--record-max-gb", type=_non_negative_float, default=10.0,
+                   help="bound on --record DIR: the oldest episodes are deleted beyond it (default 10)")
+    p.add_argument("--admin-token-file", help="serve AdminService (load / unload / pin models by RPC), guarded by "
+                   "these bearer tokens, one per line, separate from --auth-token-file's")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0 for all interfaces)")
     p.add_argument("--port", type=int, default=50051, help="gRPC port; 0 picks a free one (printed)")
     p.add_argument("--metrics-port", type=int, default=9090, help="Prometheus /metrics port; 0 = pick, -1 = off")
@@ -97,46 +108,61 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_ckpt_arg(arg: str) -> tuple[Path, str]:
     """'path' or 'path=name' -> (path, name); a '=' suffix counts as a name only if it looks like one."""
     path, sep, name = arg.rpartition("=")
-    if sep and path and _NAME.match(name):
+    if sep and path and MODEL_NAME.match(name):
         return Path(path), name
     p = Path(arg)
     return p, p.stem
 
 
-def load_models(ckpts: list[str], device: str, max_batch_size: int, backend: str = "auto") -> dict:
-    """Load, validate and warm every checkpoint; UsageError (one line) on the first bad one."""
-    from flowpolicy.policy.checkpoint import CheckpointError
-    from flowpolicy.server.models import ServedModel, resolve_device
+def load_one(path: Path, name: str, *, device: str, max_batch_size: int, backend: str = "auto"):
+    """Load, validate and warm one checkpoint -> ServedModel (CheckpointError / ValueError / RuntimeError:
+    one line). Also the loader of --models-dir and the AdminService, which load while serving."""
+    from flowpolicy.server.models import ServedModel
 
-    try:
-        device = resolve_device(device)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend)
+    warm_s = model.warm_up()
+    d = model.description
+    log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s, warm-up %.2fs",
+             name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
+             d.version, model.backend, warm_s)
+    return model
+
+
+def load_models(ckpts: list[str], loader, models_dir: str | None = None) -> tuple[dict, dict]:
+    """-> ({name: ServedModel}, {name: path} of those from models_dir). A bad --ckpt is a UsageError (one
+    line); a bad file in the models directory is skipped with one log line (it is retried once changed)."""
+    from flowpolicy.policy.checkpoint import CheckpointError
+    from flowpolicy.server.models_dir import checkpoint_files
+
     wanted: dict[str, tuple[str, Path]] = {}
     for arg in ckpts:  # cheap checks of every argument before the (slow) loading
         path, name = parse_ckpt_arg(arg)
-        if not _NAME.match(name):
-            raise UsageError(f"--ckpt {arg}: model name {name!r} must match {_NAME.pattern} (use PATH=NAME)")
+        if not MODEL_NAME.match(name):
+            raise UsageError(f"--ckpt {arg}: model name {name!r} must match {MODEL_NAME.pattern} (use PATH=NAME)")
         if name in wanted:
             raise UsageError(f"--ckpt {arg}: a model named {name!r} is already served (use PATH=NAME)")
         if not path.is_file():
             raise UsageError(f"--ckpt {arg}: no such checkpoint file: {path}")
         wanted[name] = (arg, path)
+    from_dir = checkpoint_files(Path(models_dir)) if models_dir else {}
+    for name in set(from_dir) & set(wanted):
+        raise UsageError(f"--ckpt: a model named {name!r} is also in --models-dir {models_dir}")
     models = {}
     for name, (arg, path) in wanted.items():
         try:
-            model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend)
-            warm_s = model.warm_up()
+            models[name] = loader(path, name)
         except CheckpointError as e:
             raise UsageError(f"--ckpt {arg}: {e}") from None
         except (ValueError, RuntimeError) as e:
-            raise UsageError(f"--ckpt {arg}: cannot run this checkpoint on {device}: {str(e).splitlines()[0]}") from None
-        d = model.description
-        log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s, warm-up %.2fs",
-                 name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
-                 d.version, model.backend, warm_s)
-        models[name] = model
-    return models
+            raise UsageError(f"--ckpt {arg}: cannot run this checkpoint: {str(e).splitlines()[0]}") from None
+    loaded_from_dir = {}
+    for name, path in from_dir.items():
+        try:
+            models[name] = loader(path, name)
+            loaded_from_dir[name] = path
+        except (CheckpointError, ValueError, RuntimeError) as e:
+            log.error("models dir: refused %s: %s", path.name, str(e).splitlines()[0])
+    return models, loaded_from_dir
 
 
 def _write_ready(path: str, port: int, metrics_port: int | None) -> None:
@@ -145,10 +171,11 @@ def _write_ready(path: str, port: int, metrics_port: int | None) -> None:
     os.replace(tmp, path)  # atomic: a waiting test never reads half a file
 
 
-async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace) -> None:
+async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace, loader=None,
+                from_dir: dict | None = None) -> None:
     # With zenoh endpoints in opts, start() also opens the zenoh transport over the same engine
     # (and so the same batchers), and stop() drains both.
-    server = PolicyServer(models, opts)
+    server = PolicyServer(models, opts, loader=loader, loaded_from_dir=from_dir)
     await server.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -204,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--max-request-bytes {args.max_request_bytes}: at most {MAX_REQUEST_BYTES_LIMIT} "
                              "(1 GiB)")
         tokens = tuple(read_tokens(args.auth_token_file)) if args.auth_token_file else ()
+        admin_tokens = tuple(read_tokens(args.admin_token_file)) if args.admin_token_file else ()
+        if set(admin_tokens) & set(tokens):
+            raise UsageError("--admin-token-file shares a token with --auth-token-file: a robot's token must "
+                             "not be able to change models")
         opts = ServeOptions(
             host=args.host, port=args.port, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
             max_request_bytes=args.max_request_bytes,
@@ -212,7 +243,9 @@ def main(argv: list[str] | None = None) -> int:
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
             auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
             zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),
-            zenoh_config=args.zenoh_config)
+            zenoh_config=args.zenoh_config, admin_tokens=admin_tokens, models_dir=args.models_dir,
+            models_poll_s=args.models_poll_s, record_dir=args.record,
+            record_max_bytes=int(args.record_max_gb * 2**30))
         if zenoh:
             from flowpolicy.v1.zenoh_keys import zenoh_config
             try:  # bad endpoints or config file: one line, before the (slow) model loading
@@ -229,8 +262,18 @@ def main(argv: list[str] | None = None) -> int:
             # threads spin against each other and latency collapses, so the count is a deliberate flag.
             import torch
             torch.set_num_threads(args.threads)
-        models = load_models(args.ckpt, args.device, args.max_batch_size, args.backend)
-        asyncio.run(serve(models, opts, args))
+        if not args.ckpt and not args.models_dir:
+            raise UsageError("give --ckpt PATH (repeatable) or --models-dir DIR")
+        if args.models_dir and not Path(args.models_dir).is_dir():
+            raise UsageError(f"--models-dir {args.models_dir}: no such directory")
+        from flowpolicy.server.models import resolve_device
+        try:
+            device = resolve_device(args.device)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        loader = functools.partial(load_one, device=device, max_batch_size=args.max_batch_size, backend=args.backend)
+        models, from_dir = load_models(args.ckpt, loader, args.models_dir)
+        asyncio.run(serve(models, opts, args, loader, from_dir))
     except (UsageError, TokenFileError, ServeError) as e:
         return fail("fp-serve", str(e))
     return 0

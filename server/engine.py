@@ -66,8 +66,6 @@ class _Request:
 class Engine:
     def __init__(self, models: Mapping[str, ServedModel], options: BatchingOptions = BatchingOptions(),
                  metrics: ServerMetrics | None = None, recorder=None):
-        if not models:
-            raise ValueError("an engine needs at least one model")
         self.options = options
         self.metrics = metrics
         self.registry = Registry(self._make_batcher, on_change=self._model_changed, on_retire=self._retired)

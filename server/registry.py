@@ -3,9 +3,9 @@
 A model name has one or more loaded versions (a version is the checkpoint file's content hash). New
 episodes get the name's `current` version: the pinned one if an operator pinned one, else the newest
 one added and not withdrawn. An episode holds its version (`acquire` / `release`) until it ends, so
-the answers of one episode never mix versions. A version that is neither current nor held is retired
-at once: its batcher stops and the model is dropped, so memory stays bounded however many swaps
-there were. A withdrawn version (its file removed, or unloaded by RPC) serves the episodes that hold
+the answers of one episode never mix versions. A version that is neither current, nor the newest, nor
+held is retired at once: its batcher stops and the model is dropped, so memory stays bounded however
+many swaps there were. A withdrawn version (its file removed, or unloaded by RPC) serves the episodes that hold
 it and is retired after the last one.
 
 Everything here runs on the server's event loop thread.
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import re
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -25,6 +26,8 @@ from flowpolicy.server.models import ServedModel
 from flowpolicy.v1.spec import ModelSpec
 
 log = logging.getLogger(__name__)
+
+MODEL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")  # no '@': NAME@VERSION pins a version
 
 # What a client sees of a model's shapes: a new version of a name must keep them (running clients
 # built their pipelines for them); a model with other shapes is served under another name.
@@ -181,13 +184,17 @@ class Registry:
         self._on_change(name)
 
     def _retire_unused(self, name: str) -> None:
+        """Unload what nobody can get any more: a version that is neither current, nor the newest (kept
+        for an unpin), nor held by an episode."""
         versions = self._by_name.get(name, {})
+        live = [v for v in versions.values() if not v.withdrawn]
+        keep = {id(max(live, key=lambda v: v.order))} if live else set()
         try:
-            current = self.current(name)
+            keep.add(id(self.current(name)))
         except NotFound:
-            current = None
+            pass
         for key, v in list(versions.items()):
-            if v is not current and v.holders == 0:
+            if id(v) not in keep and v.holders == 0:
                 del versions[key]
                 log.info("model %s: version %s unloaded", name, v.version)
                 self._on_retire(v)

@@ -38,11 +38,12 @@ class GatedModel(ServedModel):
         return super().run_batch(payloads)
 
 
-def start_server(models, *, max_batch_size=32, max_delay_ms=2.0, max_queue=256, grace=5.0, **kw) -> BackgroundServer:
+def start_server(models, *, max_batch_size=32, max_delay_ms=2.0, max_queue=256, grace=5.0, loader=None,
+                 loaded_from_dir=None, **kw) -> BackgroundServer:
     models = models if isinstance(models, dict) else {m.name: m for m in models}
     opts = ServeOptions(port=0, metrics_port=0, grace=grace,
                         batching=BatchingOptions(max_batch_size, max_delay_ms / 1e3, max_queue), **kw)
-    return BackgroundServer(models, opts).start()
+    return BackgroundServer(models, opts, loader=loader, loaded_from_dir=loaded_from_dir).start()
 
 
 def random_obs(rng: np.random.Generator, n_points: int = 64, state_dim: int = 9):
