@@ -74,6 +74,10 @@ class AsyncPolicySession(SessionCore):
         """Push a frame into this session's history on the server without inference (see PolicySession)."""
         await self._run(self.call(points, agent_pos, timeout_s=timeout_s, observe_only=True))
 
+    async def end_episode(self, success: bool | None = None, *, timeout_s: float | None = None) -> bool:
+        """Tell the server this episode is over, with its outcome (see PolicySession.end_episode)."""
+        return await self._run(self.episode_end(success, timeout_s=timeout_s))
+
     async def _run(self, steps) -> np.ndarray:
         """Drive a call's steps (see flowpolicy.client.session), awaiting each one."""
         try:

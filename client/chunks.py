@@ -34,6 +34,11 @@ class ActionChunkQueue:
         """True when the next call will send the observation (callers may skip rendering otherwise)."""
         return not self._pending
 
+    def end_episode(self, success: bool | None = None) -> bool:
+        """The episode is over: drop the rest of the chunk and tell the server its outcome."""
+        self._pending.clear()
+        return self.session.end_episode(success)
+
     def reset(self) -> None:
         """New episode: drop the rest of the chunk and start a new history on the server."""
         self._pending.clear()

@@ -9,6 +9,7 @@ shells around it that perform its steps and nothing else.
     ...                                         # DROP_STREAM: give the stream up; Pause(seconds): sleep;
                                                 # both are answered with None
     # StopIteration.value: actions (executed_steps, Da) float32; a failure raises PolicyError
+    steps = core.episode_end(success=True)      # the same steps; the value: whether the server took it
 """
 
 from __future__ import annotations
@@ -118,6 +119,13 @@ class RequestIds:
         return f"{self.prefix}-{self.n}"
 
 
+def build_episode_end(rid: str, model: str | None, success: bool | None, timeout_s: float | None) -> pb.ActRequest:
+    """-> the ActRequest that ends the stream's episode (no observation); success None: not known."""
+    end = pb.EpisodeEnd() if success is None else pb.EpisodeEnd(success=bool(success))
+    return pb.ActRequest(request_id=rid, model=model or "", episode_end=end,
+                         timeout_ms=max(1, int(timeout_s * 1000)) if timeout_s else 0)
+
+
 def check_response(resp: pb.ActResponse, rid: str, sent_at: float, now: float) -> tuple[np.ndarray, Timings]:
     """-> (actions (executed_steps, Da), timings); PolicyError for an error status, a stray id or a
     malformed actions tensor."""
@@ -148,6 +156,8 @@ class SessionCore:
         self.history_open = False
         self.last_timings: Timings | None = None
         self.last_model_version: str | None = None
+        self.episode_ends_refused = 0   # episode_end answers that were not OK (a server that predates it)
+        self._in_episode = False        # an answer was accepted since the last episode_end
         self._ids = RequestIds()
         self._reset = True
         self._clock = clock
@@ -183,6 +193,40 @@ class SessionCore:
                 continue
             return self._accept(reply, req, actions)
 
+    def episode_end(self, success: bool | None = None, *,
+                    timeout_s: float | None = None) -> Generator[Step, object, bool]:
+        """The steps of telling the server the episode is over, with its outcome -> whether the server
+        took it. Sent once, never retried, and never raises for the answer: a server that does not know
+        episode_end refuses it (or does not answer), which is one warning per session. Nothing is sent
+        when no request was answered since the last episode end. The next request starts a new history."""
+        self._reset = True
+        if not self._in_episode:
+            return True
+        self._in_episode = False
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        req = build_episode_end(self._ids.next(), self.model, success, timeout)
+        reply, _ = yield Send(req, timeout)
+        if not isinstance(reply, pb.ActResponse):
+            yield DROP_STREAM
+        try:
+            self._check_episode_end(reply, req.request_id, timeout)
+        except PolicyError as e:
+            self.episode_ends_refused += 1
+            if self.episode_ends_refused == 1:
+                log.warning("session to %s: the episode's end was not taken (%s: %s); its outcome is not "
+                            "recorded (further ones are not reported)", self.target, e.code, e.message)
+            return False
+        return True
+
+    def _check_episode_end(self, reply, rid: str, timeout: float) -> None:
+        if isinstance(reply, pb.ActResponse):
+            if reply.request_id != rid:
+                raise PolicyError("INTERNAL", f"response for request {reply.request_id!r} while waiting for {rid!r}")
+            if reply.status.code != 0:
+                raise PolicyError(code_name(reply.status.code), reply.status.message)
+            return
+        self._check(reply, rid, 0.0, timeout)   # raises what the missing answer means
+
     def _check(self, reply, rid: str, sent_at: float, timeout: float) -> np.ndarray:
         if reply is NoAnswer.TIMED_OUT:
             raise PolicyError("DEADLINE_EXCEEDED", f"no answer from {self.target} within {timeout:.1f}s")
@@ -207,6 +251,7 @@ class SessionCore:
             log.warning("session to %s: the server started a new observation history (reconnected)", self.target)
         self._reset = False
         self.history_open = True
+        self._in_episode = True
         return actions
 
 
@@ -235,6 +280,12 @@ class BlockingSession(SessionCore):
         """Push a frame into this session's history on the server without inference: the frames of the
         steps between two act() calls, so that the policy sees consecutive frames as in training."""
         run_steps(self.call(points, agent_pos, timeout_s=timeout_s, observe_only=True), self._perform)
+
+    def end_episode(self, success: bool | None = None, *, timeout_s: float | None = None) -> bool:
+        """Tell the server this episode is over (success: its outcome, None if unknown); the next act()
+        starts a new history. -> whether the server took it (False, with one warning per session, from a
+        server that does not know episode ends: the episode goes on as if reset() was called)."""
+        return run_steps(self.episode_end(success, timeout_s=timeout_s), self._perform)
 
     def _perform(self, step: Step):
         """Send -> (reply, sent_at); DROP_STREAM and Pause -> None."""
