@@ -2,6 +2,8 @@
 
 One episode = one Act stream session; the observation history lives on the server (a new history at
 every reset). The client keeps deadlines, reconnects on UNAVAILABLE and raises typed PolicyErrors.
+Every frame of an episode goes to the server (observe_only between chunk boundaries), and its end
+with the outcome (episode_end), so that fp-serve --record can keep the episode as training data.
 """
 
 from __future__ import annotations
@@ -16,9 +18,12 @@ class RemotePolicy:
         self.timeout_s = timeout_s
         self.session = client.session(info.name)
         self.history_restarts = 0
+        self.observe_every_frame = False
         if hasattr(self.session, "observe"):
-            # a server that can take a frame without inference gets consecutive-frame histories
+            # a server that can take a frame without inference gets consecutive-frame histories, and every
+            # frame the robot saw: a recording labels each frame with the action executed at it
             self.observe = self.session.observe
+            self.observe_every_frame = True
 
     def reset(self) -> None:
         self.session.reset()
@@ -29,6 +34,13 @@ class RemotePolicy:
         if getattr(self.session, "history_restarted", False):
             self.history_restarts += 1
         return actions
+
+    def end_episode(self, success: bool | None) -> None:
+        """The episode is over: the server hears its outcome (a server that predates episode ends refuses
+        it, which the session logs once; the episode is not failed for that)."""
+        end = getattr(self.session, "end_episode", None)
+        if callable(end):
+            end(success, timeout_s=self.timeout_s)
 
     def describe(self) -> dict:
         i = self.info

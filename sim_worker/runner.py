@@ -5,7 +5,9 @@ A policy is any object with
     act(points (N, 3), agent_pos (Ds,)) -> (k, Da) actions to execute in order
 and optionally
     observe(points, agent_pos)                push a frame into the history without inference
+    observe_every_frame: bool                 observe every frame between calls, not only the history's
     n_obs_steps: int                          frames of history the policy conditions on
+    end_episode(success: bool)                the episode is over, with its outcome (called after each one)
     describe() -> dict                        what it is (goes into the summary)
 
 Control loop per episode: reset the env to the layout of (seed, episode) on the chosen stream,
@@ -13,7 +15,9 @@ observe, call the policy, execute its chunk, repeat until max_steps (or the firs
 ``stop_on_success``). Success is the task's success flag at any step. When the policy has
 ``observe``, the frames of the n_obs_steps - 1 steps before each call are pushed too, so the history
 holds consecutive frames, as in training windows ("consecutive"); otherwise the history is built from
-the frames of successive calls ("per-call").
+the frames of successive calls ("per-call"). A policy with ``observe_every_frame`` (a served one: the
+server may record the episode, and labels each frame with the action executed at it) is given every
+frame between two calls, one observation per step.
 """
 
 from __future__ import annotations
@@ -91,7 +95,9 @@ class EpisodeRunner:
         self.env.reset(ls)
         policy.reset()
         n_obs = int(getattr(policy, "n_obs_steps", 1))
-        pushes = n_obs - 1 if hasattr(policy, "observe") else 0
+        observes = hasattr(policy, "observe")
+        pushes = n_obs - 1 if observes else 0
+        every = observes and bool(getattr(policy, "observe_every_frame", False))
         t, calls, first = 0, 0, None
         obs = self._observe()
         last_points = obs.points
@@ -114,8 +120,8 @@ class EpisodeRunner:
                 if not done and j == k - 1:
                     obs = self._observe()                  # the frame the next call acts on
                     last_points = obs.points
-                elif not done and j >= k - 1 - pushes:
-                    o = self._observe()                    # one of the n_obs_steps - 1 frames before it
+                elif not done and (every or j >= k - 1 - pushes):
+                    o = self._observe()                    # one of the n_obs_steps - 1 frames before it (or any)
                     policy.observe(o.points, o.agent_pos)
                     last_points = o.points
                 if recorder is not None:
@@ -124,6 +130,9 @@ class EpisodeRunner:
                     break
             if done:
                 break
+        end_episode = getattr(policy, "end_episode", None)
+        if callable(end_episode):
+            end_episode(first is not None)
         self.steps += t
         self.wall_s += time.perf_counter() - t_start
         return EpisodeResult(seed, episode, ls, first is not None, t, first, calls)

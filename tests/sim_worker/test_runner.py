@@ -57,6 +57,33 @@ def test_history_gets_the_frames_just_before_each_call(runner):
     assert log[1:5] == [("observe", 2), ("act", 3), ("observe", 5), ("act", 6)]
 
 
+class EveryFrame(Recording):
+    """A served policy's interface: every frame between calls, and the outcome at the end."""
+
+    observe_every_frame = True
+
+    def end_episode(self, success):
+        self.log.append(("end", success))
+
+
+class OutcomeExpert(ExpertPolicy):
+    def end_episode(self, success):
+        self.outcome = success
+
+
+def test_a_policy_that_asks_gets_every_frame_and_hears_each_outcome(runner):
+    p = EveryFrame(runner.env)
+    r = runner.run_episode(p, 0, 1)
+    assert r.length == 120 and r.policy_calls == 40
+    log = p.log[1:]
+    assert log[:7] == [("act", 0), ("observe", 1), ("observe", 2), ("act", 3), ("observe", 4), ("observe", 5),
+                       ("act", 6)]
+    assert sorted(t for kind, t in log if kind in ("act", "observe")) == list(range(120))   # each frame once
+    assert log[-1] == ("end", False)
+    expert = OutcomeExpert(runner.env)
+    assert runner.run_episode(expert, 0, 0).success and expert.outcome is True
+
+
 class Broken:
     def __init__(self, out):
         self.out = out
