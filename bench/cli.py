@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("probe", help="train one setting on one task and score it on the validation layouts "
                    "(fp-bench probe --help)", add_help=False)
 
+    sub.add_parser("replay", help="a candidate checkpoint's chunks against those served in fp-serve --record "
+                   "episodes (fp-bench replay --help)", add_help=False)
+
     tr = sub.add_parser("train", help="training-loop steps/s of the CPU presets")
     tr.add_argument("--presets", default="cpu-small,cpu-base")
     tr.add_argument("--points", type=int, default=512)
@@ -148,6 +151,9 @@ def _main(argv: list[str] | None) -> int:
     if argv[:1] == ["probe"]:    # passes the arguments after `--` on to fp-train
         from . import probe
         return probe.main(argv[1:])
+    if argv[:1] == ["replay"]:
+        from . import replay
+        return replay.main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
