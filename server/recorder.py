@@ -101,9 +101,9 @@ def _dir_size(path: Path) -> int:
 class EpisodeRecorder:
     def __init__(self, root: Path, max_bytes: int):
         self.root = Path(root)
-        if not isinstance(max_bytes, int) or max_bytes <= 0:
+        if isinstance(max_bytes, bool) or not isinstance(max_bytes, (int, float)) or not max_bytes >= 1:
             raise RecorderError(f"recording size bound must be a positive number of bytes, got {max_bytes!r}")
-        self.max_bytes = max_bytes
+        self.max_bytes = int(max_bytes)
         try:
             if self.root.exists() and not self.root.is_dir():
                 raise RecorderError(f"recording directory {self.root}: exists and is not a directory")

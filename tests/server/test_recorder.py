@@ -148,8 +148,11 @@ def test_a_bad_root_is_one_clear_error_at_construction(tmp_path):
         EpisodeRecorder(tmp_path / "file", max_bytes=1 << 20)
     with pytest.raises(RecorderError, match=r"recording directory .*file/sub: Not a directory"):
         EpisodeRecorder(tmp_path / "file" / "sub", max_bytes=1 << 20)
-    with pytest.raises(RecorderError, match="positive number of bytes"):
-        EpisodeRecorder(tmp_path / "ok", max_bytes=0)
+    for bad in (0, -1.0, float("nan"), None):
+        with pytest.raises(RecorderError, match="positive number of bytes"):
+            EpisodeRecorder(tmp_path / "ok", max_bytes=bad)
+    half = EpisodeRecorder(tmp_path / "ok", max_bytes=0.5 * 2**30)   # --record-max-gb 0.5
+    assert half.max_bytes == 2**29 and half.close()
     assert issubclass(RecorderError, ValueError)   # a user error: fp-serve prints its one line, exit status 2
 
 
