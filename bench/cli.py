@@ -70,6 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--plot", default="throughput.png")
     tp.add_argument("--json")
 
+    sw = sub.add_parser("swap", help="new model versions dropped into fp-serve --models-dir under load")
+    sw.add_argument("--preset", default="cpu-small")
+    sw.add_argument("--points", type=int, default=512)
+    sw.add_argument("--streams", type=int, default=32, help="client sessions running episodes")
+    sw.add_argument("--swaps", type=int, default=20)
+    sw.add_argument("--interval", type=float, default=3.0, help="seconds between new versions")
+    sw.add_argument("--episode-steps", type=int, default=20, help="Act calls per episode")
+    sw.add_argument("--server-threads", type=int, default=1)
+    sw.add_argument("--json")
     ov = sub.add_parser("overload", help="goodput of one fp-serve under overload, with and without short budgets")
     ov.add_argument("--preset", default="tiny")
     ov.add_argument("--points", type=int, default=64)
@@ -181,6 +190,10 @@ def _main(argv: list[str] | None) -> int:
         from . import throughput
         result = throughput.run(args.preset, args.points, args.server_threads,
                                 [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
+    elif args.cmd == "swap":
+        from . import swap
+        result = swap.run(args.preset, args.points, args.streams, args.swaps, args.interval,
+                          episode_steps=args.episode_steps, threads=args.server_threads)
     elif args.cmd == "overload":
         from . import overload
         result = overload.run(args.preset, args.points, args.server_threads, args.streams, args.channels,

@@ -51,4 +51,5 @@ def model_spec(m: pb.ModelInfo) -> ModelSpec:
                      n_obs_steps=m.n_obs_steps, n_action_steps=m.n_action_steps, executed_steps=m.executed_steps,
                      horizon=m.horizon, method=m.method, version=m.version, device=m.device, task=m.task,
                      obs_meta=meta if isinstance(meta, dict) else {}, max_batch_size=m.max_batch_size,
-                     max_request_bytes=m.max_request_bytes, current=m.current, pinned=m.pinned)
+                     max_request_bytes=m.max_request_bytes, current=m.current, pinned=m.pinned,
+                     recording=m.recording)

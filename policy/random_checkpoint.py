@@ -15,9 +15,9 @@ from .policy import Policy
 
 
 def make_random_checkpoint(path: str | os.PathLike, preset: str, n_points: int, state_dim: int = 9,
-                           action_dim: int = 4, task: str = "bench") -> Path:
+                           action_dim: int = 4, task: str = "bench", seed: int = 0) -> Path:
     """Writes a seeded random-weight policy of `preset` (points (n_points, 3), agent_pos (state_dim,),
     actions (., action_dim)) to `path`; returns the path."""
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     policy = Policy(make_config(preset, n_points=n_points, state_dim=state_dim, action_dim=action_dim)).eval()
     return save_checkpoint(path, policy, task=task, provenance={"note": f"random weights, {preset} (benchmark)"})

@@ -137,7 +137,7 @@ def is_loopback(host: str) -> bool:
 
 class PolicyServer:
     def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions(), *,
-                 loader=None, loaded_from_dir: Mapping[str, Path] | None = None):
+                 loader=None, loaded_from_dir: Mapping[str, tuple] | None = None):
         """loader(path, name) -> ServedModel: how --models-dir and AdminService load while serving."""
         self.options = options
         self.models = dict(models)

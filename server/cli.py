@@ -129,10 +129,10 @@ def load_one(path: Path, name: str, *, device: str, max_batch_size: int, backend
 
 
 def load_models(ckpts: list[str], loader, models_dir: str | None = None) -> tuple[dict, dict]:
-    """-> ({name: ServedModel}, {name: path} of those from models_dir). A bad --ckpt is a UsageError (one
+    """-> ({name: ServedModel}, {name: file signature} of those from models_dir). A bad --ckpt is a UsageError (one
     line); a bad file in the models directory is skipped with one log line (it is retried once changed)."""
     from flowpolicy.policy.checkpoint import CheckpointError
-    from flowpolicy.server.models_dir import checkpoint_files
+    from flowpolicy.server.models_dir import checkpoint_files, signature
 
     wanted: dict[str, tuple[str, Path]] = {}
     for arg in ckpts:  # cheap checks of every argument before the (slow) loading
@@ -158,8 +158,9 @@ def load_models(ckpts: list[str], loader, models_dir: str | None = None) -> tupl
     loaded_from_dir = {}
     for name, path in from_dir.items():
         try:
+            seen = signature(path)  # before reading: a file replaced meanwhile is loaded again by the watcher
             models[name] = loader(path, name)
-            loaded_from_dir[name] = path
+            loaded_from_dir[name] = seen
         except (CheckpointError, ValueError, RuntimeError) as e:
             log.error("models dir: refused %s: %s", path.name, str(e).splitlines()[0])
     return models, loaded_from_dir

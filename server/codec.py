@@ -133,7 +133,8 @@ def model_info(s: ModelSpec) -> pb.ModelInfo:
         n_obs_steps=s.n_obs_steps, n_action_steps=s.n_action_steps, executed_steps=s.executed_steps,
         horizon=s.horizon, method=s.method, version=s.version, device=s.device, task=s.task,
         obs_meta_json=json.dumps(s.obs_meta, sort_keys=True), max_batch_size=s.max_batch_size,
-        max_request_bytes=s.max_request_bytes, current=s.current, pinned=s.pinned)
+        max_request_bytes=s.max_request_bytes, current=s.current, pinned=s.pinned,
+        recording=s.recording)
 
 
 def _fmt_shape(shape: tuple[int, ...]) -> str:

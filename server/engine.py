@@ -28,7 +28,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -123,16 +123,19 @@ class Engine:
     def add_model(self, model: ServedModel) -> ModelSpec:
         """Serve a loaded, warmed-up model: new episodes of its name get it (SpecChanged if its shapes differ)."""
         v, _ = self.registry.add(model)
-        return self.registry.describe(v)
+        return self._spec(v)
 
     def describe(self, name: str = "") -> ModelSpec:
         """A model's current version ('' = the only model; NAME@VERSION = that version)."""
         name, version = split_version(name)
-        return self.registry.describe(self.registry.choose(resolve_model(name, self.obs_specs), version))
+        return self._spec(self.registry.choose(resolve_model(name, self.obs_specs), version))
 
     def descriptions(self) -> list[ModelSpec]:
         """Every loaded version (ModelSpec.current marks those new episodes get)."""
-        return [self.registry.describe(v) for v in self.registry.versions()]
+        return [self._spec(v) for v in self.registry.versions()]
+
+    def _spec(self, v: Version) -> ModelSpec:
+        return replace(self.registry.describe(v), recording=self.episodes.recorder is not None)
 
     def _model_changed(self, name: str) -> None:
         if self.metrics:

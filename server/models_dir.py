@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from flowpolicy.server.registry import MODEL_NAME, SpecChanged
 log = logging.getLogger(__name__)
 
 SUFFIX = ".pt"
+LOAD_SWITCH_INTERVAL_S = 1e-4
 
 # load(path, name) -> a loaded, warmed-up ServedModel, or an exception with a one-line message
 Loader = Callable[[Path, str], ServedModel]
@@ -65,10 +67,11 @@ class ModelsDir:
         self._task: asyncio.Task | None = None
         self.swaps = 0  # versions swapped in while serving (tests and benchmarks read it)
 
-    def watch(self, already_loaded: dict[str, Path]) -> None:
-        """Start polling (on the engine's event loop); files loaded at start-up are not loaded again."""
-        for name, path in already_loaded.items():
-            self._files[name] = _File(_signature(path), handled=True)
+    def watch(self, already_loaded: dict[str, tuple[int, int, int]]) -> None:
+        """Start polling (on the engine's event loop); already_loaded: name -> signature() of each file
+        loaded at start-up, taken before it was read (those are not loaded again unless they changed)."""
+        for name, sig in already_loaded.items():
+            self._files[name] = _File(sig, handled=True)
         self._task = asyncio.get_running_loop().create_task(self._run())
 
     async def close(self) -> None:
@@ -100,16 +103,30 @@ class ModelsDir:
                 pass
         for name, path in present.items():
             try:
-                sig = _signature(path)
+                sig = signature(path)
             except OSError:  # renamed or removed between the listing and now
                 continue
             seen = self._files.get(name)
             if seen is None or seen.signature != sig:
                 self._files[name] = _File(sig)  # changed: wait for one more poll with the same signature
+                log.debug("models dir: %s changed", path.name)
                 continue
             if not seen.handled:
                 seen.handled = True
+                log.debug("models dir: loading %s", path.name)
                 await self._load(name, path)
+
+    def _load_with_gil_share(self, path: Path, name: str) -> ServedModel:
+        """The loader, run while the event loop serves: loading and the ONNX export make many short calls
+        that release the GIL, and at the default 5 ms switch interval each one waits for a busy event loop
+        to hand the GIL back (a convoy: a load that takes 1 s alone took minutes under load). A shorter
+        interval while loading lets both threads progress."""
+        before = sys.getswitchinterval()
+        sys.setswitchinterval(LOAD_SWITCH_INTERVAL_S)
+        try:
+            return self.load(path, name)
+        finally:
+            sys.setswitchinterval(before)
 
     async def _load(self, name: str, path: Path) -> None:
         loop = asyncio.get_running_loop()
@@ -120,7 +137,7 @@ class ModelsDir:
                     return  # touched, not changed
             except NotFound:
                 pass
-            model = await loop.run_in_executor(self._loader, self.load, path, name)
+            model = await loop.run_in_executor(self._loader, self._load_with_gil_share, path, name)
             spec = self.engine.add_model(model)
         except (CheckpointError, SpecChanged, ValueError, RuntimeError, OSError) as e:
             log.error("models dir: refused %s: %s", path.name, str(e).splitlines()[0] if str(e) else type(e).__name__)
@@ -133,6 +150,7 @@ class ModelsDir:
         log.info("models dir: %s version %s now serves new episodes", name, spec.version)
 
 
-def _signature(path: Path) -> tuple[int, int, int]:
+def signature(path: Path) -> tuple[int, int, int]:
+    """(size, mtime_ns, inode): a file that looks the same on two polls is no longer being written."""
     st = path.stat()
     return st.st_size, st.st_mtime_ns, st.st_ino

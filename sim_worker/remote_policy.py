@@ -20,10 +20,10 @@ class RemotePolicy:
         self.history_restarts = 0
         self.observe_every_frame = False
         if hasattr(self.session, "observe"):
-            # a server that can take a frame without inference gets consecutive-frame histories, and every
-            # frame the robot saw: a recording labels each frame with the action executed at it
+            # a server that can take a frame without inference gets consecutive-frame histories; one that
+            # records gets every frame the robot saw (each recorded frame is labelled with its action)
             self.observe = self.session.observe
-            self.observe_every_frame = True
+            self.observe_every_frame = bool(getattr(info, "recording", False))
 
     def reset(self) -> None:
         self.session.reset()

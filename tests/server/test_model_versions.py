@@ -16,6 +16,7 @@ from flowpolicy.client import PolicyClient
 from flowpolicy.server.cli import load_one
 from flowpolicy.server.codec import encode_tensor
 from flowpolicy.server.models import file_version
+from flowpolicy.server.models_dir import signature
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 from tests.helpers import make_tiny_checkpoint
@@ -54,7 +55,7 @@ def serving(models, **opts):
 def serve_dir(models_dir, **opts):
     model = LOADER(models_dir / "door-open.pt", "door-open")
     return serving({"door-open": model}, models_dir=str(models_dir), models_poll_s=0.05,
-                   loaded_from_dir={"door-open": models_dir / "door-open.pt"}, **opts)
+                   loaded_from_dir={"door-open": signature(models_dir / "door-open.pt")}, **opts)
 
 
 def test_a_new_file_serves_new_episodes_while_running_ones_keep_their_version(versions):

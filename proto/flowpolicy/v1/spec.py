@@ -31,6 +31,7 @@ class ModelSpec:
     max_request_bytes: int = 0  # largest ActRequest the server accepts (0: not stated)
     current: bool = True   # new episodes of this name get this version
     pinned: bool = False   # an operator chose it (fp-serve's AdminService PinModel)
+    recording: bool = False  # the server records episodes: send it every frame (observe_only between calls)
 
     @classmethod
     def from_policy(cls, spec, *, name: str, task: str = "", obs_meta: dict | None = None, **served) -> "ModelSpec":
