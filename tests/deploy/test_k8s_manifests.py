@@ -75,6 +75,13 @@ def test_all_components_together_validate(everything):
     assert image == "registry.example.com/flowpolicy-serving:cuda"
 
 
+def test_the_models_volume_is_the_directory_fp_serve_watches(everything):
+    c = container(by_kind(everything)["Deployment"])
+    assert arg(c["args"], "--models-dir") == "/models" and "--ckpt" not in c["args"]
+    (mount,) = [m for m in c["volumeMounts"] if m["name"] == "models"]
+    assert mount["mountPath"] == "/models" and mount["readOnly"]
+
+
 def test_schema_validation_rejects_a_typo():
     doc = by_kind(kustomize(K8S))["Deployment"]
     container(doc)["readinessProbe"]["grpc"]["prot"] = container(doc)["readinessProbe"]["grpc"].pop("port")

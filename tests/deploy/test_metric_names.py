@@ -41,7 +41,7 @@ def test_promql_reader_finds_names_and_labels():
 
 def test_contract_table_is_read():
     metrics = contract_metrics()
-    assert len(metrics) == 9
+    assert len(metrics) == 12
     assert metrics["flowpolicy_request_duration_seconds"].type == "histogram"
     assert metrics["flowpolicy_requests_total"].labels == {"model", "code", "transport"}
 
