@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -36,7 +35,6 @@ from flowpolicy.server.registry import MODEL_NAME, SpecChanged
 log = logging.getLogger(__name__)
 
 SUFFIX = ".pt"
-LOAD_SWITCH_INTERVAL_S = 1e-4
 
 # load(path, name) -> a loaded, warmed-up ServedModel, or an exception with a one-line message
 Loader = Callable[[Path, str], ServedModel]
@@ -116,18 +114,6 @@ class ModelsDir:
                 log.debug("models dir: loading %s", path.name)
                 await self._load(name, path)
 
-    def _load_with_gil_share(self, path: Path, name: str) -> ServedModel:
-        """The loader, run while the event loop serves: loading and the ONNX export make many short calls
-        that release the GIL, and at the default 5 ms switch interval each one waits for a busy event loop
-        to hand the GIL back (a convoy: a load that takes 1 s alone took minutes under load). A shorter
-        interval while loading lets both threads progress."""
-        before = sys.getswitchinterval()
-        sys.setswitchinterval(LOAD_SWITCH_INTERVAL_S)
-        try:
-            return self.load(path, name)
-        finally:
-            sys.setswitchinterval(before)
-
     async def _load(self, name: str, path: Path) -> None:
         loop = asyncio.get_running_loop()
         try:
@@ -137,7 +123,7 @@ class ModelsDir:
                     return  # touched, not changed
             except NotFound:
                 pass
-            model = await loop.run_in_executor(self._loader, self._load_with_gil_share, path, name)
+            model = await loop.run_in_executor(self._loader, self.load, path, name)
             spec = self.engine.add_model(model)
         except (CheckpointError, SpecChanged, ValueError, RuntimeError, OSError) as e:
             log.error("models dir: refused %s: %s", path.name, str(e).splitlines()[0] if str(e) else type(e).__name__)
