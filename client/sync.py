@@ -22,10 +22,11 @@ import time
 
 import grpc
 
+from flowpolicy.client.blocking import BlockingSession
 from flowpolicy.client.channels import GrpcClientBase, StreamSlot
 from flowpolicy.client.errors import from_rpc_error
 from flowpolicy.client.messages import model_spec
-from flowpolicy.client.session import DROP_STREAM, BlockingSession, NoAnswer, Retry, Send, Step, UnaryRetry
+from flowpolicy.client.session import DROP_STREAM, NoAnswer, Retry, Send, Step, UnaryRetry
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 from flowpolicy.v1.spec import ModelSpec

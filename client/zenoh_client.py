@@ -24,9 +24,10 @@ from collections.abc import Sequence
 import zenoh
 from google.protobuf.message import DecodeError
 
+from flowpolicy.client.blocking import BlockingSession
 from flowpolicy.client.errors import PolicyError, ServerUnavailable, code_name
 from flowpolicy.client.messages import model_spec
-from flowpolicy.client.session import ANSWER_MARGIN_S, RETRY_CODES, BlockingSession, Pause, Retry, Send, Step
+from flowpolicy.client.session import ANSWER_MARGIN_S, RETRY_CODES, Pause, Retry, Send, Step
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1.spec import ModelSpec
 from flowpolicy.v1.zenoh_keys import (
