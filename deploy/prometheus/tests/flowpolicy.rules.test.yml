@@ -107,6 +107,28 @@ tests:
               summary: "bad refuses requests: queue full"
               description: "Model bad answered RESOURCE_EXHAUSTED (queue full) for the last minute."
 
+  # A refused checkpoint fires at once; loaded ones never do.
+  - interval: 1m
+    input_series:
+      - series: 'flowpolicy_model_loads_total{job="fp-serve",instance="a",model="door-open",result="refused"}'
+        values: '0 0 1 1 1'
+      - series: 'flowpolicy_model_loads_total{job="fp-serve",instance="a",model="door-open",result="loaded"}'
+        values: '0 1 2 3 4'
+    alert_rule_test:
+      - alertname: FlowPolicyCheckpointRefused
+        eval_time: 1m
+        exp_alerts: []
+      - alertname: FlowPolicyCheckpointRefused
+        eval_time: 3m
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              model: door-open
+              instance: a
+            exp_annotations:
+              summary: "A new checkpoint of door-open was refused on a"
+              description: "A checkpoint of model door-open failed the load checks in the last 10 minutes (corrupt, lying header, or other shapes); the previous version is still serving. The server's log line \"refused\" says why."
+
   # Queue at 90% for long enough fires; 40% never does; 90% for only one minute is still pending.
   - interval: 1m
     input_series:

@@ -68,6 +68,16 @@ spec:
       annotations:
         summary: '{{ $labels.model }} refuses requests: queue full'
         description: Model {{ $labels.model }} answered RESOURCE_EXHAUSTED (queue full) for the last minute.
+    - alert: FlowPolicyCheckpointRefused
+      expr: sum by (model, instance) (increase(flowpolicy_model_loads_total{result="refused"}[10m])) >
+        0
+      labels:
+        severity: warning
+      annotations:
+        summary: A new checkpoint of {{ $labels.model }} was refused on {{ $labels.instance }}
+        description: A checkpoint of model {{ $labels.model }} failed the load checks in the last 10 minutes
+          (corrupt, lying header, or other shapes); the previous version is still serving. The server's
+          log line "refused" says why.
     - alert: FlowPolicyNoTargetsUp
       expr: absent(up{job="fp-serve"} == 1)
       for: 1m
