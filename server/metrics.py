@@ -66,7 +66,10 @@ class ServerMetrics:
     # ---- wiring ------------------------------------------------------------------------------
     def set_model_info(self, d: "ModelSpec") -> None:
         self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1 if d.current else 0)
+        self.episodes.labels(d.name, d.version)       # zero baselines, as for the request series
         if d.name not in self._models:
+            for result in ("loaded", "refused"):
+                self.model_loads.labels(d.name, result)
             self._models.append(d.name)
             for transport in self._transports:
                 self._baseline(d.name, transport)

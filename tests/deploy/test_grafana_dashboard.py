@@ -83,7 +83,7 @@ def test_every_flowpolicy_query_filters_by_the_model_variable():
             e = t["expr"]
             for sel in re.findall(r"(flowpolicy_\w+)\{([^}]*)\}", e):
                 name, matchers = sel
-                if name != "flowpolicy_active_streams":  # labelled by transport only
+                if name not in ("flowpolicy_active_streams", "flowpolicy_requests_too_large_total"):  # transport only
                     assert 'model=~"$model"' in matchers, (p["title"], e)
             # No bare metric name: each one carries a selector (checked above).
             assert all(brace for brace in re.findall(r"flowpolicy_\w+(\{?)", e)), (p["title"], e)
