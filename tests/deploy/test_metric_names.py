@@ -11,8 +11,6 @@ from prometheus_client.parser import text_string_to_metric_families
 from tests.deploy.deploy_support import (contract_metrics, contract_series, dashboard_exprs,
                                          grouping_labels, metric_names, rules, selectors)
 
-pytestmark = pytest.mark.unit
-
 TARGET_LABELS = {"job", "instance"}  # added by Prometheus at scrape time
 RECORDED = {r["record"] for r in rules() if "record" in r}
 

@@ -2,6 +2,7 @@ import dataclasses
 import json
 
 import pytest
+import torch
 
 from flowpolicy.policy.config import PRESETS, PolicyConfig, PolicySpec, make_config
 from flowpolicy.policy.policy import Policy
@@ -10,7 +11,8 @@ pytestmark = pytest.mark.unit
 
 
 def test_paper_preset_parameter_count_matches_reference():
-    policy = Policy(make_config("paper", n_points=512, state_dim=9, action_dim=4))
+    with torch.device("meta"):  # shapes only: no 1 GB of weights to initialise
+        policy = Policy(make_config("paper", n_points=512, state_dim=9, action_dim=4))
     total = sum(p.numel() for p in policy.parameters())
     unet = sum(p.numel() for p in policy.unet.parameters())
     assert abs(total - 255.1e6) / 255.1e6 < 0.005

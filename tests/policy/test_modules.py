@@ -22,12 +22,13 @@ def test_shapes_through_every_module():
 
 
 def test_paper_unet_level_lengths_at_horizon_4():
-    unet = ConditionalUnet1D(4, 256, PRESETS["paper"])
+    with torch.device("meta"):  # shapes only: no 1 GB of weights to initialise or run
+        unet = ConditionalUnet1D(4, 256, PRESETS["paper"])
     lengths = []
     hooks = [m.register_forward_hook(lambda _m, _i, out: lengths.append(out.shape[-1]))
              for m in [*[d[1] for d in unet.down_modules], unet.mid_modules[1], *[u[2] for u in unet.up_modules]]]
     with torch.inference_mode():
-        unet(torch.randn(1, 4, 4), torch.zeros(1), torch.randn(1, 256))
+        unet(*(torch.empty(shape, device="meta") for shape in ((1, 4, 4), (1,), (1, 256))))
     for h in hooks:
         h.remove()
     assert lengths == [4, 2, 1, 1, 2, 4]
