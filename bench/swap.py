@@ -6,7 +6,7 @@ weights of another seed) is written beside the directory and renamed into it, `s
 `interval_s`. Reported: failed requests, episodes whose answers carried more than one version, how long
 after each file landed the first episode started on the new version, Act latency p99 before the first
 swap and in the `interval_s` after each one, and the server's RSS after the first and after the last
-swap (with the old versions unloaded).
+swap (sampled once the old versions are unloaded, or at the end of the interval).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 
 from flowpolicy.client import AsyncPolicyClient, PolicyError
 from flowpolicy.policy.random_checkpoint import make_random_checkpoint
+from flowpolicy.server.models import file_version
 
 from .harness import process, random_observation
 from .timing import percentiles_ms
@@ -65,10 +66,18 @@ async def _drive(address: str, models_dir: Path, preset: str, n_points: int, str
         with tempfile.TemporaryDirectory(dir=models_dir.parent) as tmp:
             for i in range(1, swaps + 1):
                 src = make_random_checkpoint(Path(tmp) / "next.pt", preset, n_points, seed=i)
+                new = file_version(src)
                 os.replace(src, models_dir / "bench.pt")
-                landed.append((time.monotonic(), (await client.model_info("bench")).version))
-                await asyncio.sleep(interval_s)
-                rss.append(rss_mb(pid))
+                t = time.monotonic()
+                landed.append((t, (await client.model_info("bench")).version))
+                # RSS once the old versions are unloaded (only the new one listed), or at the interval's end
+                alone = False
+                while not alone and time.monotonic() < t + interval_s - 1.0:
+                    alone = [m.version for m in await client.models()] == [new]
+                    await asyncio.sleep(0.1)
+                await asyncio.sleep(0.5)  # the retired version's batcher thread stops and frees it
+                rss.append((rss_mb(pid), alone))
+                await asyncio.sleep(max(0.0, t + interval_s - time.monotonic()))
         stop.set()
         await asyncio.gather(*tasks)
     return _summary(log, landed, rss, interval_s)
@@ -101,9 +110,16 @@ def _summary(log: list, landed: list, rss: list, interval_s: float) -> dict:
         "new_version_after_s": {"max": max((x for x in to_new if x is not None), default=None),
                                 "all": to_new, "never": sum(x is None for x in to_new)},
         "p99_before_ms": _p99(before), "p99_during_swaps_ms": _p99(during),
-        "rss_mb_after_first_swap": round(rss[0], 1) if rss else None,
-        "rss_mb_after_last_swap": round(rss[-1], 1) if rss else None,
+        # (RSS, whether the new version was then the only one loaded) after each swap
+        "rss_mb_after_each_swap": [[round(x, 1), alone] for x, alone in rss],
+        "rss_mb_after_first_swap": _first_alone(rss),
+        "rss_mb_after_last_swap": _first_alone(rss[::-1]),
     }
+
+
+def _first_alone(rss: list[tuple[float, bool]]) -> float | None:
+    """The first RSS sample taken with one version loaded (a sample with two measures the overlap)."""
+    return next((round(x, 1) for x, alone in rss if alone), None)
 
 
 def _p99(samples: list[float]) -> float | None:

@@ -196,7 +196,9 @@ async def serve(models: dict, opts: ServeOptions, args: argparse.Namespace, load
     metrics_host = opts.metrics_host or opts.host
     metrics = f", metrics on {metrics_host}:{server.metrics_port}/metrics" if server.metrics_port else ""
     zenoh = f", zenoh on {' '.join(opts.zenoh_listen or opts.zenoh_connect)}" if opts.zenoh else ""
-    print(f"fp-serve: serving {', '.join(models)} on {opts.host}:{server.port}{metrics}{zenoh}", flush=True)
+    watched = f", following {opts.models_dir}" if opts.models_dir else ""
+    served = ", ".join(models) or "no model yet"
+    print(f"fp-serve: serving {served} on {opts.host}:{server.port}{metrics}{zenoh}{watched}", flush=True)
     if args.ready_file:
         _write_ready(args.ready_file, server.port, server.metrics_port)
     try:

@@ -13,6 +13,7 @@ Everything here runs on the server's event loop thread.
 
 from __future__ import annotations
 
+import gc
 import itertools
 import logging
 import re
@@ -20,6 +21,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from flowpolicy.policy.allocator import release_freed_memory
 from flowpolicy.server.batcher import DynamicBatcher
 from flowpolicy.server.errors import NotFound, clip
 from flowpolicy.server.models import ServedModel
@@ -65,6 +67,7 @@ class Registry:
         self._pinned: dict[str, str] = {}
         self._order = itertools.count()
         self.started = False
+        self.trim = True  # hand an unloaded version's memory back to the kernel (docs/serving.md)
         self.specs: dict[str, object] = {}  # name -> PolicySpec that requests are decoded against
 
     # ---- loading -----------------------------------------------------------------------------
@@ -199,8 +202,18 @@ class Registry:
                 log.info("model %s: version %s unloaded", name, v.version)
                 self._on_retire(v)
                 # stop() joins the worker thread: off the event loop
-                threading.Thread(target=v.batcher.stop, kwargs={"timeout": 30}, daemon=True,
+                threading.Thread(target=_unload, args=(v.batcher, self.trim), daemon=True,
                                  name=f"retire-{name}").start()
         if not versions and name in self._by_name:
             del self._by_name[name]
             self.specs.pop(name, None)
+
+
+def _unload(batcher: DynamicBatcher, trim: bool) -> None:
+    """Stop a retired version's batcher (its thread holds the model's last reference), then return the
+    freed memory to the kernel."""
+    batcher.stop(timeout=30)
+    del batcher
+    gc.collect()
+    if trim:
+        release_freed_memory()

@@ -33,3 +33,31 @@ def _faults(mode: str) -> list[int]:
 def test_freed_buffers_are_reused_without_faulting_them_in_again():
     assert sum(_faults("default")[-4:]) >= 4 * PAGES * 0.9    # mapped and zeroed again every round
     assert sum(_faults("retain")[-4:]) < PAGES // 10          # the same pages, reused
+
+
+# Allocates 256 MB in 64 KiB blocks (below glibc's mmap threshold: from the heap, on a thread of its own, as
+# the server's loader does), frees all but every 16th (so the heap's top cannot shrink by itself) and prints
+# the RSS before and after release_freed_memory().
+RELEASE_PROBE = """
+import threading
+from flowpolicy.policy.allocator import release_freed_memory
+def rss_mb():
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) / 1024
+kept = []
+def churn():
+    blocks = [bytearray(64 * 1024) for _ in range(4096)]
+    kept.extend(blocks[::16])
+    del blocks
+t = threading.Thread(target=churn); t.start(); t.join()
+before = rss_mb()
+released = release_freed_memory()
+print(before, rss_mb(), released)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator")
+def test_release_hands_a_threads_freed_heap_back_to_the_kernel():
+    r = subprocess.run([sys.executable, "-c", RELEASE_PROBE], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    before, after, released = r.stdout.split()
+    assert released == "True" and float(before) - float(after) > 128   # most of the 240 MB freed

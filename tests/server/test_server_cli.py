@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import signal
 
 import grpc
 import numpy as np
 import pytest
 
+from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 from tests.server.serving_helpers import fp_serve, health_status, metric_value, scrape, wait_ready_file, wait_until
 from tests.server.test_server_act import act_request
@@ -45,6 +47,33 @@ def test_duplicate_model_names_and_bad_token_file(tmp_path, tiny_checkpoint):
     assert "already served" in line
     line = run_fails(["--ckpt", tiny_checkpoint, "--auth-token-file", str(tmp_path / "none"), "--port", "0"])
     assert "no such token file" in line
+
+
+def test_lifecycle_flags_refuse_bad_values_in_one_line(tmp_path, tiny_checkpoint):
+    assert "--ckpt PATH" in run_fails(["--port", "0"])
+    assert "no such directory" in run_fails(["--models-dir", str(tmp_path / "nope"), "--port", "0"])
+    (tmp_path / "t").write_text("shared\n")
+    line = run_fails(["--ckpt", tiny_checkpoint, "--auth-token-file", str(tmp_path / "t"),
+                      "--admin-token-file", str(tmp_path / "t"), "--port", "0"])
+    assert "shares a token" in line
+
+
+def test_a_models_dir_is_served_and_a_bad_file_in_it_is_skipped(tmp_path, tiny_checkpoint):
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "door-open.pt").write_bytes(open(tiny_checkpoint, "rb").read())
+    (models / "broken.pt").write_bytes(b"not a checkpoint")
+    ready = tmp_path / "ready.json"
+    p = fp_serve(["--models-dir", str(models), "--port", "0", "--metrics-port", "-1", "--ready-file", str(ready)])
+    try:
+        wait_ready_file(ready, p)
+        with grpc.insecure_channel(f"127.0.0.1:{json.loads(ready.read_text())['port']}") as ch:
+            listed = pb_grpc.PolicyServiceStub(ch).ListModels(pb.ListModelsRequest(), timeout=10)
+        assert [m.name for m in listed.models] == ["door-open"]
+    finally:
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    assert p.returncode == 0 and "refused broken.pt" in err and "following" in out
 
 
 def test_serves_then_drains_on_sigterm_and_exits_0(tmp_path, tiny_checkpoint):
