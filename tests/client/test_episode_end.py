@@ -12,7 +12,7 @@ from flowpolicy.client.chunks import ActionChunkQueue
 from flowpolicy.client.errors import PolicyError
 from flowpolicy.client.session import DROP_STREAM, NoAnswer, Send, run_steps
 from flowpolicy.v1 import policy_pb2 as pb
-from tests.client.test_session_core import ACTIONS, CODES, answer, core, drive, sends
+from tests.client.test_session_core import ACTIONS, CODES, answer, core, drive, scripted, sends
 
 pytestmark = pytest.mark.unit
 
@@ -31,16 +31,8 @@ def refused(req: pb.ActRequest) -> pb.ActResponse:
 
 def end(c, *replies, success=None, **kw):
     """Run one end_episode, answering its Sends in order -> (what it returned, the steps it took)."""
-    taken, pending = [], list(replies)
-
-    def perform(step):
-        taken.append(step)
-        if not isinstance(step, Send):
-            return None
-        reply = pending.pop(0)
-        return (reply(step.request) if callable(reply) else reply), 100.0
-
-    return run_steps(c.episode_end(success, **kw), perform), taken
+    taken: list = []
+    return run_steps(c.episode_end(success, **kw), scripted(replies, taken)), taken
 
 
 @pytest.mark.parametrize("success", [True, False, None])

@@ -45,10 +45,10 @@ def core(retry: Retry = Retry(backoff_base_s=0.01, backoff_max_s=0.01), timeout_
     return SessionCore("fake:1", "door-open", timeout_s, retry, clock=clock or Clock())
 
 
-def drive(c: SessionCore, *replies, **call_kw):
-    """Run one call, answering its Sends in order (a reply is a function of the request, or as is).
-    -> (actions or the raised PolicyError, the steps it took)."""
-    steps, taken, pending = c.call(POINTS, AGENT_POS, **call_kw), [], list(replies)
+def scripted(replies, taken: list):
+    """A perform(step) that records each step in `taken` and answers Sends with `replies` in order (a
+    reply is a function of the request, or as is), sent at t = 100."""
+    pending = list(replies)
 
     def perform(step):
         taken.append(step)
@@ -56,9 +56,14 @@ def drive(c: SessionCore, *replies, **call_kw):
             return None
         reply = pending.pop(0)
         return (reply(step.request) if callable(reply) else reply), 100.0
+    return perform
 
+
+def drive(c: SessionCore, *replies, **call_kw):
+    """Run one call, answering its Sends in order -> (actions or the raised PolicyError, the steps it took)."""
+    taken: list = []
     try:
-        return run_steps(steps, perform), taken
+        return run_steps(c.call(POINTS, AGENT_POS, **call_kw), scripted(replies, taken)), taken
     except PolicyError as e:
         return e, taken
 
