@@ -146,7 +146,7 @@ class ZenohTransport:
         for name in self.engine.models:
             self._queryables.append(self._z.declare_queryable(
                 act_key(name), lambda q, m=name: self._on_query(q, m), complete=True))
-            spec = dataclasses.replace(self.engine.models[name].description, max_request_bytes=self.max_request_bytes)
+            spec = dataclasses.replace(self.engine.describe(name), max_request_bytes=self.max_request_bytes)
             info = codec.model_info(spec).SerializeToString()
             self._queryables.append(self._z.declare_queryable(
                 info_key(name), lambda q, k=info_key(name), b=info: self._reply_now(q, k, b, "ModelInfo"),
