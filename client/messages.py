@@ -52,4 +52,4 @@ def model_spec(m: pb.ModelInfo) -> ModelSpec:
                      horizon=m.horizon, method=m.method, version=m.version, device=m.device, task=m.task,
                      obs_meta=meta if isinstance(meta, dict) else {}, max_batch_size=m.max_batch_size,
                      max_request_bytes=m.max_request_bytes, current=m.current, pinned=m.pinned,
-                     recording=m.recording)
+                     recording=m.recording, precision=m.precision)

@@ -23,6 +23,7 @@ from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions, is_loo
 from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions
+from flowpolicy.policy.precision_gate import DEFAULT_TOLERANCE
 from flowpolicy.server.models import BACKENDS
 from flowpolicy.server.registry import MODEL_NAME
 from flowpolicy.user_errors import fail
@@ -46,6 +47,13 @@ def _non_negative_float(text: str) -> float:
     v = float(text)
     if not v >= 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not 0 < v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return v
 
 
@@ -75,7 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="auto", choices=BACKENDS,
                    help="auto (default): onnx on the CPU, folded on a GPU; onnx: the folded policy in ONNX Runtime "
                    "(CPU); folded: convolutions reduced to their live taps for the horizon (exact, faster); "
-                   "eager: as trained")
+                   "eager: as trained; bf16 / int8: low precision in OpenVINO (CPU; pip install "
+                   "'flowpolicy-serving[lowp]'), served only if its actions pass the accuracy gate against fp32, "
+                   "onnx fp32 otherwise")
+    p.add_argument("--gate-tolerance", type=_positive_float, default=DEFAULT_TOLERANCE,
+                   help="largest action difference from fp32 a bf16 / int8 backend may show, in normalized action "
+                        f"units (each dimension's training range is [-1, 1]; default {DEFAULT_TOLERANCE})")
+    p.add_argument("--gate-data", help="DP3-format dataset (zarr, or a directory of them: the training demos or "
+                   "an --record directory) whose observations the gate uses (default: synthetic ones within the "
+                   "training ranges)")
     p.add_argument("--threads", type=_positive_int, help="torch intra-op threads for CPU inference "
                    "(default: torch's choice, one per core)")
     p.add_argument("--max-batch-size", type=_positive_int, default=32)
@@ -114,17 +130,17 @@ def parse_ckpt_arg(arg: str) -> tuple[Path, str]:
     return p, p.stem
 
 
-def load_one(path: Path, name: str, *, device: str, max_batch_size: int, backend: str = "auto"):
+def load_one(path: Path, name: str, *, device: str, max_batch_size: int, backend: str = "auto", **gate):
     """Load, validate and warm one checkpoint -> ServedModel (CheckpointError / ValueError / RuntimeError:
     one line). Also the loader of --models-dir and the AdminService, which load while serving."""
     from flowpolicy.server.models import ServedModel
 
-    model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend)
+    model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend, **gate)
     warm_s = model.warm_up()
     d = model.description
-    log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s, warm-up %.2fs",
+    log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s (%s), warm-up %.2fs",
              name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
-             d.version, model.backend, warm_s)
+             d.version, model.backend, d.precision, warm_s)
     return model
 
 
@@ -274,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             device = resolve_device(args.device)
         except ValueError as e:
             raise UsageError(str(e)) from None
-        loader = functools.partial(load_one, device=device, max_batch_size=args.max_batch_size, backend=args.backend)
+        loader = functools.partial(load_one, device=device, max_batch_size=args.max_batch_size, backend=args.backend,
+                                   gate_tolerance=args.gate_tolerance, gate_data=args.gate_data)
         models, from_dir = load_models(args.ckpt, loader, args.models_dir)
         asyncio.run(serve(models, opts, args, loader, from_dir))
     except (UsageError, TokenFileError, ServeError) as e:

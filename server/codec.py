@@ -134,7 +134,7 @@ def model_info(s: ModelSpec) -> pb.ModelInfo:
         horizon=s.horizon, method=s.method, version=s.version, device=s.device, task=s.task,
         obs_meta_json=json.dumps(s.obs_meta, sort_keys=True), max_batch_size=s.max_batch_size,
         max_request_bytes=s.max_request_bytes, current=s.current, pinned=s.pinned,
-        recording=s.recording)
+        recording=s.recording, precision=s.precision)
 
 
 def _fmt_shape(shape: tuple[int, ...]) -> str:

@@ -3,7 +3,7 @@
 `ServedModel.run_batch(payloads)` is what the model's batcher calls on its worker thread: it
 writes each payload's history frames straight into preallocated (max_batch_size, ...) buffers (one
 copy per frame: the history is never stacked on its own first), runs one forward pass of the chosen
-backend (an ONNX Runtime session reading numpy views of those buffers, or `Policy.predict_action`
+backend (an ONNX Runtime or OpenVINO runtime reading numpy views of those buffers, or `Policy.predict_action`
 under `torch.inference_mode()`) and returns one (executed_steps, Da) float32 array per payload.
 """
 
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,19 +20,9 @@ import numpy as np
 import torch
 
 from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
-from flowpolicy.policy.fold import fold_policy
-from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy
+from flowpolicy.policy.backends import BACKENDS, build_backend  # noqa: F401 (BACKENDS: fp-serve's choices)
+from flowpolicy.policy.precision_gate import DEFAULT_TOLERANCE
 from flowpolicy.v1.spec import ModelSpec
-
-# Inference backends. "folded": the U-Net with every convolution reduced to the taps that can touch real
-# input at the checkpoint's horizon (exact; 2.5-9x faster than eager on CPU for the paper-size net);
-# "onnx": the folded policy exported to ONNX Runtime (CPU only; another 1.2x on CPU, a few seconds of export
-# at load); "eager": the network as trained; "auto" (the default): onnx on the CPU when onnxruntime is
-# installed and the export checks out, folded otherwise (and on a GPU).
-BACKENDS = ("auto", "onnx", "folded", "eager")
-
-log = logging.getLogger(__name__)
-
 
 @dataclass(frozen=True)
 class Payload:
@@ -73,25 +62,14 @@ def resolve_device(device: str) -> str:
 
 class ServedModel:
     def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0,
-                 backend: str = "auto"):
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+                 backend: str = "auto", gate_tolerance: float = DEFAULT_TOLERANCE, gate_data: str | None = None):
         self.ckpt = ckpt
-        self.policy = fold_policy(ckpt.policy) if backend != "eager" else ckpt.policy
-        self.onnx: OnnxPolicy | None = None
-        if backend in ("auto", "onnx") and torch.device(device).type == "cpu":
-            try:
-                self.onnx = OnnxPolicy.build(self.policy)
-            except OnnxExportError as e:
-                if backend == "onnx":
-                    raise ValueError(f"backend onnx: {e}") from None
-                log.warning("model %s: serving the folded torch network (%s)", ckpt.name, e)
-        elif backend == "onnx":
-            raise ValueError(f"backend onnx runs on the CPU only, not on {device}; use folded")
-        self.backend = "onnx" if self.onnx else ("eager" if backend == "eager" else "folded")
-        # Serve one copy of the weights: the unfolded network (~1 GB for paper) is freed, and with onnx the
-        # torch copy too (the session holds its own).
-        self.policy = None if self.onnx else self.policy
+        chosen = build_backend(ckpt.policy, backend, device, name=ckpt.name, gate_tolerance=gate_tolerance,
+                               gate_data=gate_data)
+        self.backend, self.precision, self.gate = chosen.name, chosen.precision, chosen.gate
+        self.runtime, self.policy = chosen.runtime, chosen.policy
+        # Serve one copy of the weights: the unfolded network (~1 GB for paper) is freed, and with a runtime
+        # the torch copy too (the runtime holds its own).
         ckpt.policy = self.policy
         self.spec = ckpt.spec
         self.name = ckpt.name
@@ -109,14 +87,15 @@ class ServedModel:
         self._rng = torch.Generator().manual_seed(seed)  # noise for requests without a seed
         self.description = ModelSpec.from_policy(
             s, name=self.name, task=ckpt.task, obs_meta=ckpt.obs_meta, method=ckpt.method, version=version,
-            device=str(self.device), max_batch_size=max_batch_size)
+            device=str(self.device), max_batch_size=max_batch_size, precision=self.precision)
 
     @classmethod
     def load(cls, path: str | Path, *, name: str | None, device: str, max_batch_size: int,
-             backend: str = "auto") -> "ServedModel":
-        """Load and validate a checkpoint (CheckpointError: one clear line)."""
+             backend: str = "auto", **gate) -> "ServedModel":
+        """Load and validate a checkpoint (CheckpointError: one clear line). gate: gate_tolerance, gate_data."""
         ckpt = load_checkpoint(path, device=device, name=name or Path(path).stem)
-        return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size, backend=backend)
+        return cls(ckpt, version=file_version(path), device=device, max_batch_size=max_batch_size, backend=backend,
+                   **gate)
 
     def run_batch(self, payloads: Sequence[Payload]) -> list[np.ndarray]:
         """B payloads -> B arrays (executed_steps, Da) float32, one forward pass."""
@@ -131,8 +110,8 @@ class ServedModel:
                 agent[i, t] = frame
             if p.noise_seed is not None:
                 self._noise[i].copy_(noise_for_seed(p.noise_seed, s.horizon, s.action_dim))
-        if self.onnx is not None:  # numpy views of the buffers go straight to the session (no copy)
-            out = self.onnx.run(pts[:b], agent[:b], noise[:b])
+        if self.runtime is not None:  # numpy views of the buffers go straight to the runtime (no copy)
+            out = self.runtime.run(pts[:b], agent[:b], noise[:b])
             return [out[i] for i in range(b)]
         dev = self.device
         nb = dev.type == "cuda"

@@ -14,6 +14,8 @@ import sys
 
 from flowpolicy.sim_worker.cli_common import add_obs_args, write_json
 from flowpolicy.sim_worker.seeding import LAYOUTS
+
+BACKENDS = ("auto", "onnx", "folded", "eager", "bf16", "int8")  # flowpolicy.policy.backends.BACKENDS (no torch here)
 from flowpolicy.user_errors import fail, user_errors
 from flowpolicy.v1.spec import ModelSpec
 
@@ -33,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, help="steps per episode (default: the task family's)")
     p.add_argument("--full-episodes", action="store_true", help="run every episode to max steps (default: stop at success)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    p.add_argument("--backend", default="eager", choices=BACKENDS,
+                   help="what runs the forward pass, as fp-serve's --backend (default eager: the network as "
+                        "trained); bf16 / int8 fall back to fp32 unless they pass the accuracy gate")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: rendering and inference alternate in this process, "
                         "and spinning OpenMP threads on a busy CPU cost more than they give for small nets)")
@@ -89,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = parse_seeds(args.seeds)
         if args.episodes < 1:
             return fail("fp-eval", "--episodes must be >= 1")
-        policy = LocalPolicy(args.ckpt, device=args.device, noise_seed=args.noise_seed)
+        policy = LocalPolicy(args.ckpt, device=args.device, noise_seed=args.noise_seed, backend=args.backend)
         task = resolve_task(args.task or policy.ckpt.task)
         s = policy.spec
         model = ModelSpec.from_policy(s, name=policy.ckpt.name, task=policy.ckpt.task, obs_meta=policy.obs_meta)

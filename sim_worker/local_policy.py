@@ -12,10 +12,12 @@ import numpy as np
 
 
 class LocalPolicy:
-    def __init__(self, ckpt, device: str = "cpu", noise_seed: int | None = 0):
-        """`ckpt`: a checkpoint path, or an already loaded `flowpolicy.policy.checkpoint.Checkpoint`."""
+    def __init__(self, ckpt, device: str = "cpu", noise_seed: int | None = 0, backend: str = "eager"):
+        """`ckpt`: a checkpoint path, or an already loaded `flowpolicy.policy.checkpoint.Checkpoint`.
+        backend: as fp-serve's (flowpolicy.policy.backends); "eager" runs the checkpoint's network as is."""
         import torch
 
+        from flowpolicy.policy.backends import build_backend
         from flowpolicy.policy.checkpoint import Checkpoint, load_checkpoint
         from flowpolicy.policy.history import ObservationHistory
 
@@ -26,6 +28,7 @@ class LocalPolicy:
             self.ckpt, self.path = load_checkpoint(ckpt, device=device), str(ckpt)
         self.device = device
         self.spec = self.ckpt.spec
+        self.backend = build_backend(self.ckpt.policy, backend, device, name=self.ckpt.name)
         self.n_obs_steps = self.spec.n_obs_steps
         self.history = ObservationHistory(self.spec.n_obs_steps)
         self.generator = None
@@ -47,8 +50,11 @@ class LocalPolicy:
         torch = self._torch
         self.history.push(points, agent_pos)
         pts, pos = self.history.stacked()                       # (To, N, 3), (To, Ds)
+        if self.backend.runtime is not None:  # the same noise draw as predict_action's
+            noise = torch.randn((1, self.spec.horizon, self.spec.action_dim), generator=self.generator)
+            return self.backend.runtime.run(pts[None], pos[None], noise.numpy())[0]
         with torch.inference_mode():
-            out = self.ckpt.policy.predict_action(
+            out = self.backend.policy.predict_action(
                 torch.from_numpy(pts)[None].to(self.device), torch.from_numpy(pos)[None].to(self.device),
                 generator=self.generator)                       # (1, executed_steps, Da)
         return out[0].float().cpu().numpy()
@@ -56,6 +62,7 @@ class LocalPolicy:
     def describe(self) -> dict:
         s = self.spec
         return {"kind": "local", "ckpt": self.path, "name": self.ckpt.name, "task": self.ckpt.task,
-                "method": self.ckpt.method, "device": self.device, "n_points": s.n_points,
+                "method": self.ckpt.method, "device": self.device,
+                "backend": self.backend.name, "precision": self.backend.precision, "n_points": s.n_points,
                 "state_dim": s.state_dim, "action_dim": s.action_dim, "n_obs_steps": s.n_obs_steps,
                 "executed_steps": s.executed_steps}

@@ -107,3 +107,24 @@ def test_collect_train_evaluate(tmp_path):
                        "--no-progress"]) == 0
     obs = json.loads(out.read_text())["observation"]
     assert (obs["image_size"], obs["n_points"], obs["camera"]) == (84, 256, "corner2")
+
+
+def test_fp_eval_backends_are_fp_serves():
+    from flowpolicy.policy.backends import BACKENDS
+    from flowpolicy.sim_worker import eval_cli
+    assert eval_cli.BACKENDS == BACKENDS
+
+
+@pytest.mark.parametrize("backend", ["onnx", "int8"])
+def test_local_policy_runs_a_chosen_backend_on_the_same_noise(tiny_checkpoint, backend):
+    if backend == "int8":
+        pytest.importorskip("openvino")
+    eager, other = LocalPolicy(tiny_checkpoint, noise_seed=3), LocalPolicy(tiny_checkpoint, noise_seed=3, backend=backend)
+    assert other.describe()["backend"] == backend
+    assert other.describe()["precision"] == ("fp32" if backend == "onnx" else "int8")
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        frame = (rng.uniform(-1, 1, (64, 3)).astype(np.float32), rng.uniform(0, 1, 9).astype(np.float32))
+        a, b = eager.act(*frame), other.act(*frame)
+        assert b.shape == a.shape and b.dtype == np.float32
+        assert np.abs(a - b).max() < (1e-4 if backend == "onnx" else 0.05)

@@ -24,15 +24,15 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x66lowpolicy/v1/policy.proto\x12\rflowpolicy.v1\"J\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12#\n\x05\x64type\x18\x02 \x01(\x0e\x32\x14.flowpolicy.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"^\n\x0bObservation\x12%\n\x06points\x18\x01 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\x12(\n\tagent_pos\x18\x02 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\"\xf1\x01\n\nActRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12\r\n\x05model\x18\x02 \x01(\t\x12/\n\x0bobservation\x18\x03 \x01(\x0b\x32\x1a.flowpolicy.v1.Observation\x12\r\n\x05reset\x18\x04 \x01(\x08\x12\x12\n\ntimeout_ms\x18\x05 \x01(\r\x12\x17\n\nnoise_seed\x18\x06 \x01(\x04H\x00\x88\x01\x01\x12\x14\n\x0cobserve_only\x18\x07 \x01(\x08\x12.\n\x0b\x65pisode_end\x18\x08 \x01(\x0b\x32\x19.flowpolicy.v1.EpisodeEndB\r\n\x0b_noise_seed\".\n\nEpisodeEnd\x12\x14\n\x07success\x18\x01 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"\'\n\x06Status\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"[\n\x07Timings\x12\x15\n\rqueue_wait_ms\x18\x01 \x01(\x01\x12\x12\n\ncompute_ms\x18\x02 \x01(\x01\x12\x11\n\tserver_ms\x18\x03 \x01(\x01\x12\x12\n\nbatch_size\x18\x04 \x01(\r\"\xd6\x01\n\x0b\x41\x63tResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12%\n\x06status\x18\x02 \x01(\x0b\x32\x15.flowpolicy.v1.Status\x12&\n\x07\x61\x63tions\x18\x03 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\x12\r\n\x05model\x18\x04 \x01(\t\x12\x15\n\rmodel_version\x18\x05 \x01(\t\x12\'\n\x07timings\x18\x06 \x01(\x0b\x32\x16.flowpolicy.v1.Timings\x12\x15\n\rhistory_reset\x18\x07 \x01(\x08\"\x13\n\x11ListModelsRequest\">\n\x12ListModelsResponse\x12(\n\x06models\x18\x01 \x03(\x0b\x32\x18.flowpolicy.v1.ModelInfo\"$\n\x13GetModelInfoRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\xe5\x02\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x10\n\x08n_points\x18\x02 \x01(\r\x12\x11\n\tstate_dim\x18\x03 \x01(\r\x12\x12\n\naction_dim\x18\x04 \x01(\r\x12\x13\n\x0bn_obs_steps\x18\x05 \x01(\r\x12\x16\n\x0en_action_steps\x18\x06 \x01(\r\x12\x16\n\x0e\x65xecuted_steps\x18\x07 \x01(\r\x12\x0f\n\x07horizon\x18\x08 \x01(\r\x12\x0e\n\x06method\x18\t \x01(\t\x12\x0f\n\x07version\x18\n \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x0b \x01(\t\x12\x0c\n\x04task\x18\x0c \x01(\t\x12\x15\n\robs_meta_json\x18\r \x01(\t\x12\x16\n\x0emax_batch_size\x18\x0e \x01(\r\x12\x19\n\x11max_request_bytes\x18\x0f \x01(\x04\x12\x0f\n\x07\x63urrent\x18\x10 \x01(\x08\x12\x0e\n\x06pinned\x18\x11 \x01(\x08\x12\x11\n\trecording\x18\x12 \x01(\x08\",\n\x0eLoadModelChunk\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"3\n\x12UnloadModelRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\'\n\x13UnloadModelResponse\x12\x10\n\x08versions\x18\x01 \x03(\t\"0\n\x0fPinModelRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t*1\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x32\xf2\x01\n\rPolicyService\x12@\n\x03\x41\x63t\x12\x19.flowpolicy.v1.ActRequest\x1a\x1a.flowpolicy.v1.ActResponse(\x01\x30\x01\x12Q\n\nListModels\x12 .flowpolicy.v1.ListModelsRequest\x1a!.flowpolicy.v1.ListModelsResponse\x12L\n\x0cGetModelInfo\x12\".flowpolicy.v1.GetModelInfoRequest\x1a\x18.flowpolicy.v1.ModelInfo2\xf2\x01\n\x0c\x41\x64minService\x12\x46\n\tLoadModel\x12\x1d.flowpolicy.v1.LoadModelChunk\x1a\x18.flowpolicy.v1.ModelInfo(\x01\x12T\n\x0bUnloadModel\x12!.flowpolicy.v1.UnloadModelRequest\x1a\".flowpolicy.v1.UnloadModelResponse\x12\x44\n\x08PinModel\x12\x1e.flowpolicy.v1.PinModelRequest\x1a\x18.flowpolicy.v1.ModelInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1a\x66lowpolicy/v1/policy.proto\x12\rflowpolicy.v1\"J\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12#\n\x05\x64type\x18\x02 \x01(\x0e\x32\x14.flowpolicy.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"^\n\x0bObservation\x12%\n\x06points\x18\x01 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\x12(\n\tagent_pos\x18\x02 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\"\xf1\x01\n\nActRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12\r\n\x05model\x18\x02 \x01(\t\x12/\n\x0bobservation\x18\x03 \x01(\x0b\x32\x1a.flowpolicy.v1.Observation\x12\r\n\x05reset\x18\x04 \x01(\x08\x12\x12\n\ntimeout_ms\x18\x05 \x01(\r\x12\x17\n\nnoise_seed\x18\x06 \x01(\x04H\x00\x88\x01\x01\x12\x14\n\x0cobserve_only\x18\x07 \x01(\x08\x12.\n\x0b\x65pisode_end\x18\x08 \x01(\x0b\x32\x19.flowpolicy.v1.EpisodeEndB\r\n\x0b_noise_seed\".\n\nEpisodeEnd\x12\x14\n\x07success\x18\x01 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"\'\n\x06Status\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"[\n\x07Timings\x12\x15\n\rqueue_wait_ms\x18\x01 \x01(\x01\x12\x12\n\ncompute_ms\x18\x02 \x01(\x01\x12\x11\n\tserver_ms\x18\x03 \x01(\x01\x12\x12\n\nbatch_size\x18\x04 \x01(\r\"\xd6\x01\n\x0b\x41\x63tResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12%\n\x06status\x18\x02 \x01(\x0b\x32\x15.flowpolicy.v1.Status\x12&\n\x07\x61\x63tions\x18\x03 \x01(\x0b\x32\x15.flowpolicy.v1.Tensor\x12\r\n\x05model\x18\x04 \x01(\t\x12\x15\n\rmodel_version\x18\x05 \x01(\t\x12\'\n\x07timings\x18\x06 \x01(\x0b\x32\x16.flowpolicy.v1.Timings\x12\x15\n\rhistory_reset\x18\x07 \x01(\x08\"\x13\n\x11ListModelsRequest\">\n\x12ListModelsResponse\x12(\n\x06models\x18\x01 \x03(\x0b\x32\x18.flowpolicy.v1.ModelInfo\"$\n\x13GetModelInfoRequest\x12\r\n\x05model\x18\x01 \x01(\t\"\xf8\x02\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x10\n\x08n_points\x18\x02 \x01(\r\x12\x11\n\tstate_dim\x18\x03 \x01(\r\x12\x12\n\naction_dim\x18\x04 \x01(\r\x12\x13\n\x0bn_obs_steps\x18\x05 \x01(\r\x12\x16\n\x0en_action_steps\x18\x06 \x01(\r\x12\x16\n\x0e\x65xecuted_steps\x18\x07 \x01(\r\x12\x0f\n\x07horizon\x18\x08 \x01(\r\x12\x0e\n\x06method\x18\t \x01(\t\x12\x0f\n\x07version\x18\n \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x0b \x01(\t\x12\x0c\n\x04task\x18\x0c \x01(\t\x12\x15\n\robs_meta_json\x18\r \x01(\t\x12\x16\n\x0emax_batch_size\x18\x0e \x01(\r\x12\x19\n\x11max_request_bytes\x18\x0f \x01(\x04\x12\x0f\n\x07\x63urrent\x18\x10 \x01(\x08\x12\x0e\n\x06pinned\x18\x11 \x01(\x08\x12\x11\n\trecording\x18\x12 \x01(\x08\x12\x11\n\tprecision\x18\x13 \x01(\t\",\n\x0eLoadModelChunk\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"3\n\x12UnloadModelRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\"\'\n\x13UnloadModelResponse\x12\x10\n\x08versions\x18\x01 \x03(\t\"0\n\x0fPinModelRequest\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t*1\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x32\xf2\x01\n\rPolicyService\x12@\n\x03\x41\x63t\x12\x19.flowpolicy.v1.ActRequest\x1a\x1a.flowpolicy.v1.ActResponse(\x01\x30\x01\x12Q\n\nListModels\x12 .flowpolicy.v1.ListModelsRequest\x1a!.flowpolicy.v1.ListModelsResponse\x12L\n\x0cGetModelInfo\x12\".flowpolicy.v1.GetModelInfoRequest\x1a\x18.flowpolicy.v1.ModelInfo2\xf2\x01\n\x0c\x41\x64minService\x12\x46\n\tLoadModel\x12\x1d.flowpolicy.v1.LoadModelChunk\x1a\x18.flowpolicy.v1.ModelInfo(\x01\x12T\n\x0bUnloadModel\x12!.flowpolicy.v1.UnloadModelRequest\x1a\".flowpolicy.v1.UnloadModelResponse\x12\x44\n\x08PinModel\x12\x1e.flowpolicy.v1.PinModelRequest\x1a\x18.flowpolicy.v1.ModelInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'flowpolicy.v1.policy_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_DTYPE']._serialized_start=1533
-  _globals['_DTYPE']._serialized_end=1582
+  _globals['_DTYPE']._serialized_start=1552
+  _globals['_DTYPE']._serialized_end=1601
   _globals['_TENSOR']._serialized_start=45
   _globals['_TENSOR']._serialized_end=119
   _globals['_OBSERVATION']._serialized_start=121
@@ -54,17 +54,17 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GETMODELINFOREQUEST']._serialized_start=945
   _globals['_GETMODELINFOREQUEST']._serialized_end=981
   _globals['_MODELINFO']._serialized_start=984
-  _globals['_MODELINFO']._serialized_end=1341
-  _globals['_LOADMODELCHUNK']._serialized_start=1343
-  _globals['_LOADMODELCHUNK']._serialized_end=1387
-  _globals['_UNLOADMODELREQUEST']._serialized_start=1389
-  _globals['_UNLOADMODELREQUEST']._serialized_end=1440
-  _globals['_UNLOADMODELRESPONSE']._serialized_start=1442
-  _globals['_UNLOADMODELRESPONSE']._serialized_end=1481
-  _globals['_PINMODELREQUEST']._serialized_start=1483
-  _globals['_PINMODELREQUEST']._serialized_end=1531
-  _globals['_POLICYSERVICE']._serialized_start=1585
-  _globals['_POLICYSERVICE']._serialized_end=1827
-  _globals['_ADMINSERVICE']._serialized_start=1830
-  _globals['_ADMINSERVICE']._serialized_end=2072
+  _globals['_MODELINFO']._serialized_end=1360
+  _globals['_LOADMODELCHUNK']._serialized_start=1362
+  _globals['_LOADMODELCHUNK']._serialized_end=1406
+  _globals['_UNLOADMODELREQUEST']._serialized_start=1408
+  _globals['_UNLOADMODELREQUEST']._serialized_end=1459
+  _globals['_UNLOADMODELRESPONSE']._serialized_start=1461
+  _globals['_UNLOADMODELRESPONSE']._serialized_end=1500
+  _globals['_PINMODELREQUEST']._serialized_start=1502
+  _globals['_PINMODELREQUEST']._serialized_end=1550
+  _globals['_POLICYSERVICE']._serialized_start=1604
+  _globals['_POLICYSERVICE']._serialized_end=1846
+  _globals['_ADMINSERVICE']._serialized_start=1849
+  _globals['_ADMINSERVICE']._serialized_end=2091
 # @@protoc_insertion_point(module_scope)

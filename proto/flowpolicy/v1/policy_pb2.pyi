@@ -113,7 +113,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size", "max_request_bytes", "current", "pinned", "recording")
+    __slots__ = ("name", "n_points", "state_dim", "action_dim", "n_obs_steps", "n_action_steps", "executed_steps", "horizon", "method", "version", "device", "task", "obs_meta_json", "max_batch_size", "max_request_bytes", "current", "pinned", "recording", "precision")
     NAME_FIELD_NUMBER: _ClassVar[int]
     N_POINTS_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -132,6 +132,7 @@ class ModelInfo(_message.Message):
     CURRENT_FIELD_NUMBER: _ClassVar[int]
     PINNED_FIELD_NUMBER: _ClassVar[int]
     RECORDING_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_FIELD_NUMBER: _ClassVar[int]
     name: str
     n_points: int
     state_dim: int
@@ -150,7 +151,8 @@ class ModelInfo(_message.Message):
     current: bool
     pinned: bool
     recording: bool
-    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ..., max_request_bytes: _Optional[int] = ..., current: _Optional[bool] = ..., pinned: _Optional[bool] = ..., recording: _Optional[bool] = ...) -> None: ...
+    precision: str
+    def __init__(self, name: _Optional[str] = ..., n_points: _Optional[int] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., executed_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., method: _Optional[str] = ..., version: _Optional[str] = ..., device: _Optional[str] = ..., task: _Optional[str] = ..., obs_meta_json: _Optional[str] = ..., max_batch_size: _Optional[int] = ..., max_request_bytes: _Optional[int] = ..., current: _Optional[bool] = ..., pinned: _Optional[bool] = ..., recording: _Optional[bool] = ..., precision: _Optional[str] = ...) -> None: ...
 
 class LoadModelChunk(_message.Message):
     __slots__ = ("name", "data")

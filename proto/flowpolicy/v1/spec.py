@@ -32,11 +32,12 @@ class ModelSpec:
     current: bool = True   # new episodes of this name get this version
     pinned: bool = False   # an operator chose it (fp-serve's AdminService PinModel)
     recording: bool = False  # the server records episodes: send it every frame (observe_only between calls)
+    precision: str = ""    # what serves it: "fp32", or "bf16" / "int8" after passing the accuracy gate
 
     @classmethod
     def from_policy(cls, spec, *, name: str, task: str = "", obs_meta: dict | None = None, **served) -> "ModelSpec":
         """From a policy's shape config (flowpolicy.policy.config.PolicySpec, read by attribute) plus the
-        served fields (method, version, device, max_batch_size, max_request_bytes)."""
+        served fields (method, version, device, max_batch_size, max_request_bytes, precision)."""
         return cls(name=name, n_points=spec.n_points, state_dim=spec.state_dim, action_dim=spec.action_dim,
                    n_obs_steps=spec.n_obs_steps, n_action_steps=spec.n_action_steps,
                    executed_steps=spec.executed_steps, horizon=spec.horizon, task=task,

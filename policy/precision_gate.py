@@ -1,0 +1,117 @@
+"""The accuracy gate a low-precision backend passes before it is served.
+
+The candidate and the fp32 policy answer the same observations with the same noise; the gate passes when
+the largest difference of any action, in normalized action units, is within the tolerance. Normalized
+units are the policy's own: the action normalizer maps each action dimension's training range onto
+[-1, 1], so a tolerance of 0.05 is 2.5% of every dimension's range, whatever its physical unit
+(docs/serving.md, "Low precision", says what that is on Metaworld and Adroit and why it was chosen).
+
+Observations come from a dataset of the task (training demos or fp-serve --record episodes), or, without
+one, are drawn uniformly within the ranges the normalizers saw in training.
+
+    result = check(fp32_run, lowp_run, policy, synthetic_observations(policy))
+    result.passed, result.max_diff, result.line()
+
+`fp32_run` / `lowp_run`: (B, To, N, 3), (B, To, Ds), (B, H, Da) float32 numpy -> (B, executed_steps, Da).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .policy import Policy
+
+DEFAULT_TOLERANCE = 0.05
+N_OBSERVATIONS = 32
+SINGLE_CALLS = 4  # observations also answered one at a time: small batches may run another kernel
+
+RunFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class GateError(ValueError):
+    """The gate's observations cannot be built (a dataset that does not fit the model); one line."""
+
+
+@dataclass(frozen=True)
+class Observations:
+    points: np.ndarray     # (B, To, N, 3)
+    agent_pos: np.ndarray  # (B, To, Ds)
+    noise: np.ndarray      # (B, H, Da)
+    source: str            # "synthetic" or the dataset's path
+
+
+@dataclass(frozen=True)
+class GateResult:
+    passed: bool
+    max_diff: float         # normalized action units
+    max_diff_raw: float     # the action's own units
+    tolerance: float
+    n_observations: int
+    source: str
+
+    def line(self) -> str:
+        verdict = "within" if self.passed else "over"
+        return (f"max action difference from fp32 {self.max_diff:.4f} (normalized units; {self.max_diff_raw:.4g} raw) "
+                f"{verdict} tolerance {self.tolerance:g} on {self.n_observations} {self.source} observations")
+
+
+def _noise(policy: Policy, n: int, rng: np.random.Generator) -> np.ndarray:
+    s = policy.spec
+    return rng.standard_normal((n, s.horizon, s.action_dim)).astype(np.float32)
+
+
+def _range(normalizer) -> tuple[np.ndarray, np.ndarray]:
+    return normalizer.data_min.detach().cpu().numpy(), normalizer.data_max.detach().cpu().numpy()
+
+
+def synthetic_observations(policy: Policy, n: int = N_OBSERVATIONS, seed: int = 0) -> Observations:
+    """n observations drawn uniformly within the normalizers' training ranges (points and states)."""
+    s = policy.spec
+    rng = np.random.default_rng(seed)
+    (plo, phi), (slo, shi) = _range(policy.point_normalizer), _range(policy.state_normalizer)
+    points = rng.uniform(plo, phi, (n, s.n_obs_steps, s.n_points, 3)).astype(np.float32)
+    agent_pos = rng.uniform(slo, shi, (n, s.n_obs_steps, s.state_dim)).astype(np.float32)
+    return Observations(points, agent_pos, _noise(policy, n, rng), "synthetic")
+
+
+def dataset_observations(policy: Policy, path: str | Path, n: int = N_OBSERVATIONS, seed: int = 0) -> Observations:
+    """n windows of To consecutive frames, spread over a DP3-format dataset (a zarr or a directory of them)."""
+    from .dataset import DatasetError, read_dataset
+
+    s = policy.spec
+    try:
+        data = read_dataset(path)
+    except DatasetError as e:
+        raise GateError(f"gate data: {e}") from None
+    points, state = data.data["point_cloud"][..., :3], data.data["state"]
+    if points.shape[1:] != (s.n_points, 3) or state.shape[1:] != (s.state_dim,):
+        raise GateError(f"gate data {path}: frames of {points.shape[1]} points and {state.shape[1]} state dims, "
+                        f"the model takes {s.n_points} and {s.state_dim}")
+    starts = [i for sl in data.episode_slices() for i in range(sl.start, sl.stop - s.n_obs_steps + 1)]
+    if not starts:
+        raise GateError(f"gate data {path}: no episode has {s.n_obs_steps} frames")
+    rng = np.random.default_rng(seed)
+    picks = np.sort(rng.choice(starts, size=min(n, len(starts)), replace=False))
+    window = np.arange(s.n_obs_steps)
+    return Observations(points[picks[:, None] + window].astype(np.float32),
+                        state[picks[:, None] + window].astype(np.float32),
+                        _noise(policy, len(picks), rng), str(path))
+
+
+def check(reference: RunFn, candidate: RunFn, policy: Policy, obs: Observations,
+          tolerance: float = DEFAULT_TOLERANCE) -> GateResult:
+    """Compares the candidate with fp32 on every observation as one batch, and on the first few one by one."""
+    ref = reference(obs.points, obs.agent_pos, obs.noise)
+    got = [candidate(obs.points, obs.agent_pos, obs.noise)]
+    ref_parts = [ref]
+    for i in range(min(SINGLE_CALLS, len(ref))):
+        got.append(candidate(obs.points[i : i + 1], obs.agent_pos[i : i + 1], obs.noise[i : i + 1]))
+        ref_parts.append(ref[i : i + 1])
+    raw = np.concatenate([np.abs(g - r).reshape(-1, r.shape[-1]) for g, r in zip(got, ref_parts)])
+    scale = policy.action_normalizer.scale.detach().cpu().numpy()  # normalized = raw * scale + offset
+    diff = float((raw * np.abs(scale)).max()) if np.isfinite(raw).all() else float("inf")
+    return GateResult(passed=diff <= tolerance, max_diff=diff, max_diff_raw=float(raw.max()), tolerance=tolerance,
+                      n_observations=len(ref), source=obs.source)
