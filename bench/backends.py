@@ -1,43 +1,115 @@
 """fp-bench backends: the CPU inference backends side by side on the same weights and inputs.
 
-    eager     the network as trained (plain fp32 PyTorch)
-    folded    convolutions reduced to their live taps at the horizon (policy/fold.py)
-    onnx      the folded policy in ONNX Runtime (policy/onnx_backend.py): fp-serve's default on the CPU
-    compiled  the folded policy under torch.compile (inductor; optional: a C++ compiler and a long wait)
+    eager       the network as trained (plain fp32 PyTorch)
+    folded      convolutions reduced to their live taps at the horizon (policy/fold.py)
+    onnx        the folded policy in ONNX Runtime (policy/onnx_backend.py): fp-serve's default on the CPU
+    bf16, int8  the folded policy in OpenVINO at low precision (policy/openvino_backend.py): fp-serve --backend
+    compiled    the folded policy under torch.compile (inductor; optional: a C++ compiler and a long wait)
+and, with --candidates, the low-precision designs that were measured and not kept (docs/serving.md, "Low
+precision"): ONNX Runtime's dynamic int8 quantization, torch bf16 autocast (oneDNN), OpenVINO fp32, and
+OpenVINO int4 weights (group-wise, 128 per group).
 
-For batch 1 and 32: median ms per call (interleaved runs), the ratio to eager, the largest action
-difference from eager, and the start-up cost (export / compile seconds) each backend pays once.
+For batch 1 and 32: median ms per call (interleaved runs), the ratios to eager and to onnx, the largest
+action difference from eager, and the start-up cost (export / compress / compile seconds) each pays once.
 """
 from __future__ import annotations
 
+import io
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from flowpolicy.policy.fold import fold_policy
-from flowpolicy.policy.onnx_backend import OnnxPolicy
+from flowpolicy.policy.onnx_backend import OnnxPolicy, export_onnx
+from flowpolicy.policy.openvino_backend import LowPrecisionError, OpenVinoPolicy
 
 from .nfe import example_inputs, make_policies
 from .timing import interleaved, median_ms
 
 
-def _torch_call(fn, inputs):
+def _torch_call(fn, inputs, autocast: bool = False):
     def call():
-        with torch.inference_mode():
-            return fn(inputs[0], inputs[1], noise=inputs[2]).numpy()
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            return fn(inputs[0], inputs[1], noise=inputs[2]).float().numpy()
     return call
 
 
+def _numpy_call(run, inputs):
+    arrays = [x.numpy() for x in inputs]
+    return lambda: run(*arrays)
+
+
+def _timed(build):
+    t0 = time.perf_counter()
+    out = build()
+    return out, time.perf_counter() - t0
+
+
+def _ort_int8_dynamic(folded):
+    """ONNX Runtime's dynamic quantization (int8 weights, activations quantized per call)."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with tempfile.TemporaryDirectory() as d:
+        src, dst = Path(d, "fp32.onnx"), Path(d, "int8.onnx")
+        src.write_bytes(export_onnx(folded))
+        quantize_dynamic(src, dst, weight_type=QuantType.QInt8)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = torch.get_num_threads(), 1
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts.log_severity_level = 3
+        session = ort.InferenceSession(dst.read_bytes(), opts, providers=["CPUExecutionProvider"])
+    return lambda p, a, n: session.run(None, {"points": p, "agent_pos": a, "noise": n})[0]
+
+
+def _openvino_plain(folded, mode: str):
+    """OpenVINO at fp32, or with int4 weights (NNCF, group size 128, smaller layers left int8)."""
+    import contextlib
+    import logging
+
+    import nncf
+    import openvino as ov
+    from nncf.quantization.advanced_parameters import AdvancedCompressionParameters, GroupSizeFallbackMode
+
+    model = ov.convert_model(io.BytesIO(export_onnx(folded)))
+    if mode == "int4":
+        nncf.set_log_level(logging.ERROR)
+        with contextlib.redirect_stdout(io.StringIO()):
+            model = nncf.compress_weights(
+                model, mode=nncf.CompressWeightsMode.INT4_SYM, ratio=1.0, group_size=128,
+                advanced_parameters=AdvancedCompressionParameters(group_size_fallback_mode=GroupSizeFallbackMode.IGNORE))
+    compiled = ov.Core().compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": torch.get_num_threads(),
+                                                      "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"})
+    request = compiled.create_infer_request()
+    return lambda p, a, n: np.array(request.infer({"points": p, "agent_pos": a, "noise": n})[0])
+
+
 def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (1, 32), runs: int = 20,
-        compile: bool = True) -> dict:
+        compile: bool = True, low_precision: bool = True, candidates: bool = False) -> dict:
     plain = make_policies(preset, n_points, "cpu")["flowpolicy"]
-    t0 = time.perf_counter()
-    folded = fold_policy(plain)
-    startup = {"eager": 0.0, "folded": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    onnx = OnnxPolicy.build(folded)
-    startup["onnx"] = startup["folded"] + time.perf_counter() - t0
+    folded, fold_s = _timed(lambda: fold_policy(plain))
+    startup = {"eager": 0.0, "folded": fold_s}
+    onnx, s = _timed(lambda: OnnxPolicy.build(folded))
+    startup["onnx"] = fold_s + s
+    numpy_runs = {"onnx": onnx.run}
+    if low_precision:
+        for precision in ("bf16", "int8"):
+            try:
+                lowp, s = _timed(lambda: OpenVinoPolicy.build(folded, precision))
+            except LowPrecisionError as e:
+                startup[precision] = str(e)
+                continue
+            numpy_runs[precision], startup[precision] = lowp.run, fold_s + s
+    if candidates:
+        for name, build in (("ort-int8-dynamic", lambda: _ort_int8_dynamic(folded)),
+                            ("openvino-fp32", lambda: _openvino_plain(folded, "fp32")),
+                            ("openvino-int4", lambda: _openvino_plain(folded, "int4"))):
+            numpy_runs[name], s = _timed(build)
+            startup[name] = fold_s + s
+        startup["torch-bf16-autocast"] = fold_s
     compiled = None
     if compile:
         compiled = torch.compile(folded.predict_action, dynamic=False)
@@ -45,8 +117,10 @@ def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (
                  "startup_s": startup, "batches": {}}
     for b in batches:
         inputs = example_inputs(plain, b, "cpu")
-        fns = {"eager": _torch_call(plain.predict_action, inputs), "folded": _torch_call(folded.predict_action, inputs),
-               "onnx": _torch_call(onnx.predict_action, inputs)}
+        fns = {"eager": _torch_call(plain.predict_action, inputs), "folded": _torch_call(folded.predict_action, inputs)}
+        fns.update({name: _numpy_call(fn, inputs) for name, fn in numpy_runs.items()})
+        if candidates:
+            fns["torch-bf16-autocast"] = _torch_call(folded.predict_action, inputs, autocast=True)
         if compiled is not None:
             fns["compiled"] = _torch_call(compiled, inputs)
             t0 = time.perf_counter()
@@ -55,10 +129,11 @@ def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (
         n = runs if b == 1 else max(3, runs // 4)
         times = interleaved(fns, n, warmup=2)
         ref = fns["eager"]()
+        eager_ms, onnx_ms = median_ms(times["eager"]), median_ms(times["onnx"])
         row = {}
         for name, fn in fns.items():
             ms = median_ms(times[name])
-            row[name] = {"ms": ms, "speedup_vs_eager": median_ms(times["eager"]) / ms,
+            row[name] = {"ms": ms, "speedup_vs_eager": eager_ms / ms, "speedup_vs_onnx": onnx_ms / ms,
                          "max_abs_diff": float(np.abs(fn() - ref).max())}
         out["batches"][str(b)] = row
     ms_b1 = {k: v["ms"] for k, v in out["batches"][str(batches[0])].items()}

@@ -46,12 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
     gpu.add_argument("--runs", type=int, default=100)
     gpu.add_argument("--json")
 
-    be = sub.add_parser("backends", help="CPU inference backends: eager / folded / onnx / torch.compile")
+    be = sub.add_parser("backends", help="CPU inference backends: eager / folded / onnx / bf16 / int8 / torch.compile")
     be.add_argument("--preset", default="paper")
     be.add_argument("--points", type=int, default=512)
     be.add_argument("--batches", default="1,32")
     be.add_argument("--runs", type=int, default=20)
     be.add_argument("--no-compile", action="store_true", help="skip torch.compile (needs a C++ compiler, ~1 min)")
+    be.add_argument("--no-low-precision", action="store_true", help="skip the bf16 / int8 backends (OpenVINO)")
+    be.add_argument("--candidates", action="store_true", help="also the low-precision designs not kept: ONNX "
+                    "Runtime dynamic int8, torch bf16 autocast, OpenVINO fp32 and int4 weights")
     be.add_argument("--json")
 
     sv = sub.add_parser("serve", help="Act over gRPC vs in-process vs a bare gRPC ping-pong")
@@ -182,7 +185,8 @@ def _main(argv: list[str] | None) -> int:
     elif args.cmd == "backends":
         from . import backends
         result = backends.run(args.preset, args.points, tuple(int(x) for x in args.batches.split(",")), args.runs,
-                              compile=not args.no_compile)
+                              compile=not args.no_compile, low_precision=not args.no_low_precision,
+                              candidates=args.candidates)
     elif args.cmd == "serve":
         from . import serving
         result = serving.serve(args.preset, args.points, args.server_threads, args.requests)
