@@ -10,11 +10,14 @@ precision"): ONNX Runtime's dynamic int8 quantization, torch bf16 autocast (oneD
 OpenVINO int4 weights (group-wise, 128 per group).
 
 For batch 1 and 32: median ms per call (interleaved runs), the ratios to eager and to onnx, the largest
-action difference from eager, and the start-up cost (export / compress / compile seconds) each pays once.
+action difference from eager, the start-up cost (export / compress / compile seconds) each pays once, and the
+resident memory the fp32 and low-precision runtimes hold once built (rss_growth_mb).
 """
 from __future__ import annotations
 
+import gc
 import io
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -22,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowpolicy.policy.allocator import release_freed_memory
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxPolicy, export_onnx
 from flowpolicy.policy.openvino_backend import LowPrecisionError, OpenVinoPolicy
@@ -46,6 +50,14 @@ def _timed(build):
     t0 = time.perf_counter()
     out = build()
     return out, time.perf_counter() - t0
+
+
+def _rss_mb() -> float:
+    """Resident memory after handing freed heap back to the kernel, so that growth counts what is held."""
+    gc.collect()
+    release_freed_memory()
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def _ort_int8_dynamic(folded):
@@ -92,17 +104,20 @@ def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (
     plain = make_policies(preset, n_points, "cpu")["flowpolicy"]
     folded, fold_s = _timed(lambda: fold_policy(plain))
     startup = {"eager": 0.0, "folded": fold_s}
+    rss = {}  # MB the runtime holds once built (its weights, compiled kernels and arenas)
+    before = _rss_mb()
     onnx, s = _timed(lambda: OnnxPolicy.build(folded))
-    startup["onnx"] = fold_s + s
+    startup["onnx"], rss["onnx"] = fold_s + s, _rss_mb() - before
     numpy_runs = {"onnx": onnx.run}
     if low_precision:
         for precision in ("bf16", "int8"):
+            before = _rss_mb()
             try:
-                lowp, s = _timed(lambda: OpenVinoPolicy.build(folded, precision))
+                lowp, s = _timed(lambda: OpenVinoPolicy.build(folded, precision, static_batches=(1, max(batches))))
             except LowPrecisionError as e:
                 startup[precision] = str(e)
                 continue
-            numpy_runs[precision], startup[precision] = lowp.run, fold_s + s
+            numpy_runs[precision], startup[precision], rss[precision] = lowp.run, fold_s + s, _rss_mb() - before
     if candidates:
         for name, build in (("ort-int8-dynamic", lambda: _ort_int8_dynamic(folded)),
                             ("openvino-fp32", lambda: _openvino_plain(folded, "fp32")),
@@ -114,7 +129,7 @@ def run(preset: str = "paper", n_points: int = 512, batches: tuple[int, ...] = (
     if compile:
         compiled = torch.compile(folded.predict_action, dynamic=False)
     out: dict = {"preset": preset, "n_points": n_points, "threads": torch.get_num_threads(), "runs": runs,
-                 "startup_s": startup, "batches": {}}
+                 "startup_s": startup, "rss_growth_mb": rss, "batches": {}}
     for b in batches:
         inputs = example_inputs(plain, b, "cpu")
         fns = {"eager": _torch_call(plain.predict_action, inputs), "folded": _torch_call(folded.predict_action, inputs)}

@@ -43,8 +43,10 @@ class Backend:
 
 
 def build_backend(policy: Policy, backend: str = "auto", device: str = "cpu", *, name: str = "model",
-                  gate_tolerance: float = DEFAULT_TOLERANCE, gate_data: str | None = None) -> Backend:
-    """ValueError (one line) for a backend that cannot run here; the policy is not changed."""
+                  max_batch_size: int = 1, gate_tolerance: float = DEFAULT_TOLERANCE,
+                  gate_data: str | None = None) -> Backend:
+    """ValueError (one line) for a backend that cannot run here; the policy is not changed. bf16 / int8 compile
+    batch 1 and `max_batch_size` for their static shapes (other sizes run on a dynamic batch axis)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     on_cpu = torch.device(device).type == "cpu"
@@ -55,7 +57,7 @@ def build_backend(policy: Policy, backend: str = "auto", device: str = "cpu", *,
     folded = fold_policy(policy)
     gate = None
     if backend in PRECISIONS:
-        lowp, gate = _low_precision(folded, backend, name, gate_tolerance, gate_data)
+        lowp, gate = _low_precision(folded, backend, name, (1, max_batch_size), gate_tolerance, gate_data)
         if lowp is not None:
             return Backend(backend, backend, lowp, None, gate)
     if backend == "folded" or not on_cpu:
@@ -69,11 +71,11 @@ def build_backend(policy: Policy, backend: str = "auto", device: str = "cpu", *,
         return Backend("folded", "fp32", None, folded, gate)
 
 
-def _low_precision(folded: Policy, precision: str, name: str, tolerance: float,
+def _low_precision(folded: Policy, precision: str, name: str, static_batches: tuple[int, ...], tolerance: float,
                    gate_data: str | None) -> tuple[OpenVinoPolicy | None, GateResult | None]:
     """The OpenVINO policy at `precision` if it passes the gate, else None (one log line), and the verdict."""
     try:
-        lowp = OpenVinoPolicy.build(folded, precision)
+        lowp = OpenVinoPolicy.build(folded, precision, static_batches=static_batches)
     except LowPrecisionError as e:
         log.warning("model %s: serving fp32 instead of %s: %s", name, precision, e)
         return None, None

@@ -27,6 +27,7 @@ from .policy import Policy
 DEFAULT_TOLERANCE = 0.05
 N_OBSERVATIONS = 32
 SINGLE_CALLS = 4  # observations also answered one at a time: small batches may run another kernel
+PARTIAL_BATCH = 3  # and as a batch of a size no runtime compiles statically (the dynamic batch axis)
 
 RunFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -103,14 +104,13 @@ def dataset_observations(policy: Policy, path: str | Path, n: int = N_OBSERVATIO
 
 def check(reference: RunFn, candidate: RunFn, policy: Policy, obs: Observations,
           tolerance: float = DEFAULT_TOLERANCE) -> GateResult:
-    """Compares the candidate with fp32 on every observation as one batch, and on the first few one by one."""
+    """Compares the candidate with fp32 on every observation as one batch, on the first few one by one, and on
+    a small batch of them."""
     ref = reference(obs.points, obs.agent_pos, obs.noise)
-    got = [candidate(obs.points, obs.agent_pos, obs.noise)]
-    ref_parts = [ref]
-    for i in range(min(SINGLE_CALLS, len(ref))):
-        got.append(candidate(obs.points[i : i + 1], obs.agent_pos[i : i + 1], obs.noise[i : i + 1]))
-        ref_parts.append(ref[i : i + 1])
-    raw = np.concatenate([np.abs(g - r).reshape(-1, r.shape[-1]) for g, r in zip(got, ref_parts)])
+    n = len(ref)
+    parts = [slice(0, n), *(slice(i, i + 1) for i in range(min(SINGLE_CALLS, n))), slice(0, min(PARTIAL_BATCH, n))]
+    raw = np.concatenate([np.abs(candidate(obs.points[sl], obs.agent_pos[sl], obs.noise[sl]) - ref[sl]).reshape(-1, ref.shape[-1])
+                          for sl in parts])
     scale = policy.action_normalizer.scale.detach().cpu().numpy()  # normalized = raw * scale + offset
     diff = float((raw * np.abs(scale)).max()) if np.isfinite(raw).all() else float("inf")
     return GateResult(passed=diff <= tolerance, max_diff=diff, max_diff_raw=float(raw.max()), tolerance=tolerance,

@@ -64,8 +64,8 @@ class ServedModel:
     def __init__(self, ckpt: Checkpoint, *, version: str, device: str, max_batch_size: int, seed: int = 0,
                  backend: str = "auto", gate_tolerance: float = DEFAULT_TOLERANCE, gate_data: str | None = None):
         self.ckpt = ckpt
-        chosen = build_backend(ckpt.policy, backend, device, name=ckpt.name, gate_tolerance=gate_tolerance,
-                               gate_data=gate_data)
+        chosen = build_backend(ckpt.policy, backend, device, name=ckpt.name, max_batch_size=max_batch_size,
+                               gate_tolerance=gate_tolerance, gate_data=gate_data)
         self.backend, self.precision, self.gate = chosen.name, chosen.precision, chosen.gate
         self.runtime, self.policy = chosen.runtime, chosen.policy
         # Serve one copy of the weights: the unfolded network (~1 GB for paper) is freed, and with a runtime

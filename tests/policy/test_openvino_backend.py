@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from flowpolicy.policy.fold import fold_policy
-from flowpolicy.policy.openvino_backend import INT8_F32_MAX_BATCH, LowPrecisionError, OpenVinoPolicy
+from flowpolicy.policy.openvino_backend import LowPrecisionError, OpenVinoPolicy
 from tests.helpers import make_tiny_policy
 
 REAL_OPENVINO = pytest.importorskip("openvino")
@@ -28,9 +28,9 @@ def _inputs(policy, batch, seed=0):
 
 @pytest.mark.parametrize("precision", ["bf16", "int8"])
 def test_low_precision_actions_stay_close_to_fp32(folded, precision):
-    lowp = OpenVinoPolicy.build(folded, precision, threads=1)
+    lowp = OpenVinoPolicy.build(folded, precision, threads=1, static_batches=(1, 4))
     assert lowp.precision == precision
-    for batch in (1, 3, INT8_F32_MAX_BATCH + 2):  # both int8 stages: fp32 activations, then bf16 ones
+    for batch in (1, 3, 4):  # static batch 1 (int8: fp32 activations), the dynamic model, static batch 4
         points, agent_pos, noise = _inputs(folded, batch, seed=batch)
         with torch.inference_mode():
             ref = folded.predict_action(torch.from_numpy(points), torch.from_numpy(agent_pos),
@@ -43,11 +43,12 @@ def test_low_precision_actions_stay_close_to_fp32(folded, precision):
         assert np.abs(lowp.run(points, agent_pos, noise) - ref).max() == diff
 
 
-def test_int8_picks_fp32_activations_for_small_batches(folded):
-    lowp = OpenVinoPolicy.build(folded, "int8", threads=1)
-    small, large = lowp.stages[0][1], lowp.stages[1][1]
-    assert lowp._request(1) is small and lowp._request(INT8_F32_MAX_BATCH) is small
-    assert lowp._request(INT8_F32_MAX_BATCH + 1) is large and lowp._request(1000) is large
+def test_static_batches_get_their_own_compiled_model(folded):
+    lowp = OpenVinoPolicy.build(folded, "int8", threads=1, static_batches=(1, 4))
+    assert set(lowp.requests) == {1, 4, None}
+    shapes = {b: [tuple(t.get_partial_shape().to_shape()) if t.get_partial_shape().is_static else None
+                  for t in r.model_inputs] for b, r in lowp.requests.items()}
+    assert shapes[1][0][0] == 1 and shapes[4][0][0] == 4 and shapes[None] == [None, None, None]
 
 
 def test_unknown_precision_and_missing_runtime_are_one_line(folded, monkeypatch):

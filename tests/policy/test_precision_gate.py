@@ -45,14 +45,15 @@ def test_differences_are_measured_in_normalized_action_units(policy):
     assert not failed.passed and "over tolerance 0.05 on 6 synthetic observations" in failed.line()
 
 
-def test_single_calls_are_checked_too(policy):
-    """A candidate that is right at full batch but wrong one at a time (another kernel) fails."""
+@pytest.mark.parametrize("wrong_at", [1, 3])
+def test_single_calls_and_small_batches_are_checked_too(policy, wrong_at):
+    """A candidate right at full batch but wrong one at a time, or at a size between (another compiled model)."""
     obs = synthetic_observations(policy, n=6)
     ref = np.zeros((6, policy.spec.executed_steps, policy.spec.action_dim), np.float32)
 
-    def wrong_alone(points, agent_pos, noise):
-        return ref[: len(points)] + (1.0 if len(points) == 1 else 0.0)
-    assert not check(_fixed(ref), wrong_alone, policy, obs).passed
+    def wrong_at_size(points, agent_pos, noise):
+        return ref[: len(points)] + (1.0 if len(points) == wrong_at else 0.0)
+    assert not check(_fixed(ref), wrong_at_size, policy, obs).passed
 
 
 def test_nan_actions_fail_the_gate(policy):

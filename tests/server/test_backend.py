@@ -81,7 +81,7 @@ def test_low_precision_that_cannot_be_built_falls_back_to_fp32(tiny_checkpoint, 
     from flowpolicy.policy import backends
     from flowpolicy.policy.openvino_backend import LowPrecisionError
 
-    def unavailable(policy, precision, threads=None):
+    def unavailable(policy, precision, **options):
         raise LowPrecisionError("OpenVINO could not compile the bf16 model: simulated")
     monkeypatch.setattr(backends.OpenVinoPolicy, "build", unavailable)
     model = ServedModel.load(tiny_checkpoint, name="m", device="cpu", max_batch_size=2, backend="bf16")
