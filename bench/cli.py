@@ -21,8 +21,18 @@ def _write(result: dict, path: str | None) -> None:
             f.write(text + "\n")
 
 
+def _cpu_units() -> list[str]:
+    """The CPU's low-precision units (Linux /proc/cpuinfo flags), which decide what bf16 / int8 gain."""
+    try:
+        flags = next((line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags")), [])
+    except OSError:
+        return []
+    return [f for f in ("avx512_bf16", "amx_bf16", "avx512_vnni", "amx_int8") if f in flags]
+
+
 def _machine() -> dict:
     return {"machine": platform.machine(), "processor": platform.processor(), "python": platform.python_version(),
+            "cpu_units": _cpu_units(),
             "torch": torch.__version__, "threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "date": time.strftime("%Y-%m-%d")}
@@ -56,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--candidates", action="store_true", help="also the low-precision designs not kept: ONNX "
                     "Runtime dynamic int8, torch bf16 autocast, OpenVINO fp32 and int4 weights")
     be.add_argument("--json")
+    be.add_argument("--readme", help="rewrite the low-precision table of this README (between fp-bench-backends markers)")
 
     sv = sub.add_parser("serve", help="Act over gRPC vs in-process vs a bare gRPC ping-pong")
     sv.add_argument("--preset", default="paper")
@@ -219,6 +230,10 @@ def _main(argv: list[str] | None) -> int:
     if args.cmd == "all" and args.readme:
         from .report import render, update_readme
         update_readme(args.readme, render(result, "fp-bench " + " ".join(argv)))
+    if args.cmd == "backends" and args.readme:
+        from .report import BACKENDS_END, BACKENDS_START, render_backends, update_readme
+        update_readme(args.readme, render_backends(result, "fp-bench " + " ".join(argv), result["machine"]),
+                      BACKENDS_START, BACKENDS_END)
     return 0
 
 

@@ -1,13 +1,18 @@
-"""Markdown for the README's performance section, generated from `fp-bench all` JSON.
+"""Markdown for the README's performance section, generated from `fp-bench all` and `fp-bench backends` JSON.
 
-`fp-bench all --readme README.md` replaces the text between the two markers below with the new table,
-so the figures in the README are always the output of one run of the command it names.
+`fp-bench all --readme README.md` replaces the text between the fp-bench markers below with the new table, and
+`fp-bench backends --readme README.md` the low-precision table between its own markers, so the figures in the
+README are always the output of one run of the command each names.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 START, END = "<!-- fp-bench:start -->", "<!-- fp-bench:end -->"
+BACKENDS_START, BACKENDS_END = "<!-- fp-bench-backends:start -->", "<!-- fp-bench-backends:end -->"
+PRECISION = {"eager": "fp32", "folded": "fp32", "onnx": "fp32", "bf16": "bf16", "int8": "int8 weights",
+             "compiled": "fp32", "ort-int8-dynamic": "int8", "torch-bf16-autocast": "bf16", "openvino-fp32": "fp32",
+             "openvino-int4": "int4 weights"}
 
 
 def _f(x: float, digits: int = 1) -> str:
@@ -37,8 +42,9 @@ def render(r: dict, command: str) -> str:
     be = r.get("backends")
     if be:  # older JSONs have no backend comparison
         b1, b32 = be["batches"]["1"], be["batches"]["32"]
-        lines.append(f"| backends, batch 1 / 32 (eager, folded, ONNX Runtime) | "
-                     + "; ".join(f"{k} {_f(b1[k]['ms'])} / {_f(b32[k]['ms'])} ms" for k in ("eager", "folded", "onnx"))
+        names = [k for k in ("eager", "folded", "onnx", "bf16", "int8") if k in b1]
+        lines.append(f"| backends, batch 1 / 32 ({', '.join(names)}) | "
+                     + "; ".join(f"{k} {_f(b1[k]['ms'])} / {_f(b32[k]['ms'])} ms" for k in names)
                      + f" (ONNX export at load: {_f(be['startup_s']['onnx'] - be['startup_s']['folded'])} s) |")
     lines += [
         f"| Act over gRPC, one stream (p50 / p99) | {_f(s['grpc_p50_ms'], 2)} / {_f(s['grpc_p99_ms'], 2)} ms |",
@@ -64,11 +70,30 @@ def render(r: dict, command: str) -> str:
     return "\n".join(lines)
 
 
-def update_readme(path: str | Path, markdown: str) -> None:
+def render_backends(r: dict, command: str, machine: dict) -> str:
+    """The backends side by side: ms at batch 1 and 32, ratios to onnx fp32, action difference, start-up."""
+    b1, b32 = r["batches"]["1"], r["batches"]["32"]
+    units = ", ".join(machine.get("cpu_units") or []) or "no bf16 / int8 units"
+    lines = [f"Measured by `{command}` on {machine['date']}: {machine['machine']} CPU ({units}), torch {machine['torch']}, "
+             f"{r['threads']} thread(s), preset `{r['preset']}`, {r['n_points']} points (random weights). Medians of "
+             "interleaved calls; `bf16` and `int8` are what `fp-serve --backend bf16|int8` serves, the other "
+             "low-precision rows are designs measured and not kept (docs/serving.md, Low precision).",
+             "", "| backend | precision | batch 1 ms | vs onnx | batch 32 ms | vs onnx | max action diff vs eager | "
+             "start-up s |", "|---|---|---|---|---|---|---|---|"]
+    for k in sorted(b1, key=lambda k: b1[k]["ms"]):
+        start = r["startup_s"].get(k)
+        lines.append(f"| {k} | {PRECISION.get(k, '?')} | {_f(b1[k]['ms'], 2)} | {_f(b1[k]['speedup_vs_onnx'], 2)}x | "
+                     f"{_f(b32[k]['ms'], 1)} | {_f(b32[k]['speedup_vs_onnx'], 2)}x | "
+                     f"{max(b1[k]['max_abs_diff'], b32[k]['max_abs_diff']):.1e} | "
+                     f"{_f(start, 1) if isinstance(start, float) else '-'} |")
+    return "\n".join(lines)
+
+
+def update_readme(path: str | Path, markdown: str, start: str = START, end: str = END) -> None:
     path = Path(path)
     text = path.read_text()
-    if START not in text or END not in text:
-        raise ValueError(f"{path}: no {START} ... {END} markers to replace")
-    head, rest = text.split(START, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{START}\n{markdown}\n{END}{tail}")
+    if start not in text or end not in text:
+        raise ValueError(f"{path}: no {start} ... {end} markers to replace")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{start}\n{markdown}\n{end}{tail}")

@@ -23,15 +23,36 @@ def test_nfe_writes_its_figures(tmp_path):
 def test_backends_compares_every_cpu_backend(tmp_path):
     out = tmp_path / "be.json"
     assert cli.main(["backends", "--preset", "tiny", "--points", "32", "--batches", "1,4", "--runs", "3",
-                     "--no-compile", "--json", str(out)]) == 0
+                     "--no-compile", "--no-low-precision", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert set(r["batches"]) == {"1", "4"}
     for row in r["batches"].values():
         assert set(row) == {"eager", "folded", "onnx"}
         assert row["eager"]["speedup_vs_eager"] == 1.0 and row["eager"]["max_abs_diff"] == 0.0
+        assert row["onnx"]["speedup_vs_onnx"] == 1.0
         assert all(v["ms"] > 0 and v["max_abs_diff"] < 1e-5 for v in row.values())
     assert r["startup_s"]["onnx"] >= r["startup_s"]["folded"] > 0
-    assert r["fastest_b1"] in {"eager", "folded", "onnx"}
+    assert r["fastest_b1"] in {"eager", "folded", "onnx"} and r["rss_growth_mb"]["onnx"] > 0
+
+
+def test_backends_low_precision_rows_and_readme_table(tmp_path):
+    pytest.importorskip("openvino")
+    out, readme = tmp_path / "be.json", tmp_path / "README.md"
+    readme.write_text("# x\n<!-- fp-bench-backends:start -->\nSTALE-TABLE\n<!-- fp-bench-backends:end -->\ntail\n")
+    assert cli.main(["backends", "--preset", "tiny", "--points", "32", "--batches", "1,32", "--runs", "3",
+                     "--no-compile", "--candidates", "--json", str(out), "--readme", str(readme)]) == 0
+    r = json.loads(out.read_text())
+    chosen, rejected = {"bf16", "int8"}, {"ort-int8-dynamic", "torch-bf16-autocast", "openvino-fp32", "openvino-int4"}
+    for row in r["batches"].values():
+        assert set(row) == {"eager", "folded", "onnx"} | chosen | rejected
+        for name in chosen | {"ort-int8-dynamic", "torch-bf16-autocast"}:
+            assert 0 < row[name]["max_abs_diff"] < 0.1  # low precision: close, not exact
+        assert row["openvino-fp32"]["max_abs_diff"] < 1e-4
+    assert all(r["startup_s"][k] > r["startup_s"]["folded"] for k in chosen) and set(r["rss_growth_mb"]) >= chosen
+    assert isinstance(r["machine"]["cpu_units"], list)
+    text = readme.read_text()
+    assert "STALE-TABLE" not in text and text.endswith("<!-- fp-bench-backends:end -->\ntail\n")
+    assert "| int8 | int8 weights |" in text and "Measured by `fp-bench backends --preset tiny" in text
 
 
 def test_train_speed_runs_the_training_loop(tmp_path):
@@ -63,7 +84,8 @@ def test_all_quick_writes_every_figure(tmp_path):
     assert serve["grpc_p50_ms"] > serve["floor_p50_ms"] > 0  # a real call costs more than the bare transport
     assert serve["backend"] == "auto" and serve["breakdown_p50_ms"]["compute"] > 0
     assert set(serve["breakdown_p50_ms"]) == {"queue_wait", "compute", "server_other", "outside_server"}
-    assert set(r["backends"]["batches"]["32"]) == {"eager", "folded", "onnx"}  # all runs without torch.compile
+    assert {"eager", "folded", "onnx"} <= set(r["backends"]["batches"]["32"])  # all runs without torch.compile
+    assert "compiled" not in r["backends"]["batches"]["32"]
     tp = r["throughput"]
     assert [p["streams"] for p in tp["points"]] == [1, 8, 32]
     assert tp["points"][-1]["mean_batch_size"] > 1  # 32 streams really get batched
