@@ -52,11 +52,13 @@ class GateResult:
     tolerance: float
     n_observations: int
     source: str
+    noise_spread: float     # for scale: median difference of fp32's own actions under two noise draws (normalized)
 
     def line(self) -> str:
         verdict = "within" if self.passed else "over"
         return (f"max action difference from fp32 {self.max_diff:.4f} (normalized units; {self.max_diff_raw:.4g} raw) "
-                f"{verdict} tolerance {self.tolerance:g} on {self.n_observations} {self.source} observations")
+                f"{verdict} tolerance {self.tolerance:g} on {self.n_observations} {self.source} observations "
+                f"(fp32 under another noise draw differs by {self.noise_spread:.3f} at the median)")
 
 
 def _noise(policy: Policy, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -111,7 +113,9 @@ def check(reference: RunFn, candidate: RunFn, policy: Policy, obs: Observations,
     parts = [slice(0, n), *(slice(i, i + 1) for i in range(min(SINGLE_CALLS, n))), slice(0, min(PARTIAL_BATCH, n))]
     raw = np.concatenate([np.abs(candidate(obs.points[sl], obs.agent_pos[sl], obs.noise[sl]) - ref[sl]).reshape(-1, ref.shape[-1])
                           for sl in parts])
-    scale = policy.action_normalizer.scale.detach().cpu().numpy()  # normalized = raw * scale + offset
-    diff = float((raw * np.abs(scale)).max()) if np.isfinite(raw).all() else float("inf")
+    scale = np.abs(policy.action_normalizer.scale.detach().cpu().numpy())  # normalized = raw * scale + offset
+    diff = float((raw * scale).max()) if np.isfinite(raw).all() else float("inf")
+    other_noise = np.random.default_rng(1).standard_normal(obs.noise.shape).astype(np.float32)
+    spread = float(np.median(np.abs(reference(obs.points, obs.agent_pos, other_noise) - ref) * scale))
     return GateResult(passed=diff <= tolerance, max_diff=diff, max_diff_raw=float(raw.max()), tolerance=tolerance,
-                      n_observations=len(ref), source=obs.source)
+                      n_observations=n, source=obs.source, noise_spread=spread)

@@ -40,6 +40,7 @@ def test_differences_are_measured_in_normalized_action_units(policy):
     result = check(_fixed(ref), _fixed(off), policy, obs)
     assert result.passed and result.max_diff == pytest.approx(0.9 * DEFAULT_TOLERANCE, rel=1e-4)
     assert result.max_diff_raw == pytest.approx(off[0, 0, 0], rel=1e-5) and result.n_observations == 6
+    assert result.noise_spread == 0.0  # this fixed "policy" ignores its noise
     off[..., 0] *= 2
     failed = check(_fixed(ref), _fixed(off), policy, obs)
     assert not failed.passed and "over tolerance 0.05 on 6 synthetic observations" in failed.line()
@@ -54,6 +55,18 @@ def test_single_calls_and_small_batches_are_checked_too(policy, wrong_at):
     def wrong_at_size(points, agent_pos, noise):
         return ref[: len(points)] + (1.0 if len(points) == wrong_at else 0.0)
     assert not check(_fixed(ref), wrong_at_size, policy, obs).passed
+
+
+def test_the_noise_spread_is_fp32s_own_difference_under_another_draw(policy):
+    import torch
+
+    def fp32(points, agent_pos, noise):
+        with torch.inference_mode():
+            return policy.predict_action(torch.from_numpy(points), torch.from_numpy(agent_pos),
+                                         noise=torch.from_numpy(noise)).numpy()
+    result = check(fp32, fp32, policy, synthetic_observations(policy, n=8))
+    assert result.passed and result.max_diff < 1e-5 and result.noise_spread > 0.01  # batch size: float rounding only
+    assert f"differs by {result.noise_spread:.3f} at the median" in result.line()
 
 
 def test_nan_actions_fail_the_gate(policy):
