@@ -59,7 +59,7 @@ COPY bench ./bench
 COPY cli ./cli
 COPY proto ./proto
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install . && rm -rf /src
+    pip install ".[lowp]" && rm -rf /src
 WORKDIR /home/flowpolicy
 USER 10001:10001
 EXPOSE 50051 9090 7447
@@ -82,7 +82,7 @@ COPY bench ./bench
 COPY cli ./cli
 COPY proto ./proto
 RUN --mount=type=cache,target=/root/.cache/pip \
-    pip install . && rm -rf /src
+    pip install ".[lowp]" && rm -rf /src
 WORKDIR /home/flowpolicy
 USER 10001:10001
 EXPOSE 50051 9090 7447

@@ -3,7 +3,7 @@
 # nothing. Python packages go into the active virtual/conda environment, or else into the project's own
 # .venv (scripts/python_env.sh), never into a system Python.
 #
-#   bash scripts/install.sh          # everything the tests need: the project with its dev extra, a real
+#   bash scripts/install.sh          # everything the tests need: the project with its dev and lowp extras, a real
 #                                    # Prometheus (promtool), the Node.js client's packages
 #   bash scripts/install.sh --run    # what running needs: headless rendering libraries, torch, the project
 #
@@ -20,18 +20,19 @@ ensure_debs libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6   # headless MuJoCo 
 [ "$mode" = test ] && ensure_debs prometheus                 # a real Prometheus (and promtool) for the tests
 
 use_python_env
-extras=(); [ "$mode" = test ] && extras=(--extra dev)
+# The tests need the low-precision backends (lowp) too; the image installs lowp without the dev tools.
+extras=(); [ "$mode" = test ] && extras=(--extra dev --extra lowp)
 if gaps=$(python scripts/check_install.py "${extras[@]}"); then
   echo "install: nothing to install into $FP_ENV_LINE ($("$FP_ENV_PYTHON" -V))"
 else
-  echo "install: torch and the project$([ "$mode" = test ] && echo ' with its dev extra') into $FP_ENV_LINE ($gaps)"
+  echo "install: torch and the project$([ "$mode" = test ] && echo ' with its dev and lowp extras') into $FP_ENV_LINE ($gaps)"
   # torch first, as the CPU wheel (a bare `torch` requirement pulls a multi-GB CUDA build); the project's own
   # requirement is a range this satisfies, and a torch already there is kept.
   if ! python -c "import torch" 2>/dev/null; then
     pip install -q torch==2.13.0
   fi
   if [ "$mode" = test ]; then
-    pip install -q -e ".[dev]"
+    pip install -q -e ".[dev,lowp]"
   else
     pip install -q -e .
   fi
