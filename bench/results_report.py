@@ -130,6 +130,67 @@ def probe_table(probes: list[dict]) -> list[str]:
     return out
 
 
+PRECISIONS = ("eager", "bf16", "int8")  # fp-eval --backend, fp32 first
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre, half = p + z * z / (2 * n), z * ((p * (1 - p) + z * z / (4 * n)) / n) ** 0.5
+    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+
+
+def load_precision(folder: Path) -> dict[str, dict[str, dict]]:
+    """<folder>/TASK__BACKEND.json (fp-eval summaries) -> {task: {backend: summary}}."""
+    out: dict[str, dict[str, dict]] = {}
+    for path in sorted(folder.glob("*__*.json")) if folder.is_dir() else []:
+        rec = read_json(path)
+        if not isinstance(rec, dict) or not {"task", "episodes", "policy"} <= set(rec):
+            raise ResultsError(f"{path}: not an fp-eval summary")
+        out.setdefault(rec["task"], {})[path.stem.split("__", 1)[1]] = rec
+    return out
+
+
+def _outcomes(rec: dict) -> dict[tuple, bool]:
+    return {(e["seed"], e["episode"]): bool(e["success"]) for e in rec["episodes"]}
+
+
+def precision_table(evals: dict[str, dict[str, dict]]) -> list[str]:
+    """Per task: fp32's successes with their 95% interval, then each low precision's on the same episodes, whether
+    it lies in that interval, how many episodes changed outcome, what served (the gate may fall back to fp32)."""
+    if not evals:
+        return ["None yet."]
+    lines = ["| task | checkpoint | fp32 (eager) | bf16 | int8 | policy p50 ms fp32 / bf16 / int8 |",
+             "|---|---|---|---|---|---|"]
+    for task, recs in sorted(evals.items()):
+        ref = recs.get("eager")
+        if ref is None:
+            continue
+        base = _outcomes(ref)
+        k = sum(base.values())
+        lo, hi = wilson(k, len(base))
+        cells = [f"{k}/{len(base)} = {100 * k / len(base):.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f})"]
+        for backend in PRECISIONS[1:]:
+            rec = recs.get(backend)
+            if rec is None:
+                cells.append("-")
+                continue
+            got = _outcomes(rec)
+            if set(got) != set(base):
+                raise ResultsError(f"{task}: the {backend} evaluation ran other episodes than fp32's")
+            j = sum(got.values())
+            served = rec["policy"].get("precision", "?")
+            verdict = "within" if lo - 1e-9 <= j / len(got) <= hi + 1e-9 else "OUTSIDE"
+            flipped = sum(got[e] != base[e] for e in base)
+            cells.append(f"{j}/{len(got)} = {100 * j / len(got):.1f}%, {verdict}; {flipped} episodes changed"
+                         + ("" if served == backend else f"; served {served} (gate)"))
+        lat = " / ".join(f"{recs[b]['latency_ms']['p50']:.2f}" if b in recs else "-" for b in PRECISIONS)
+        lines.append(f"| {task} | `{ref['policy'].get('ckpt', '?')}` | " + " | ".join(cells) + f" | {lat} |")
+    return lines
+
+
 def commands(runs: dict, experts: dict) -> list[str]:
     """Each run's recorded commands, then each expert's, as code blocks."""
     blocks = [(_label(k), [runs[k]["commands"][c] for c in ("collect", "train", "eval")]) for k in sorted(runs)]
@@ -139,7 +200,7 @@ def commands(runs: dict, experts: dict) -> list[str]:
 
 TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-figure": "The paper's protocol figure",
           "probes": "Probes on validation layouts", "runs": "Every run", "pending": "Pending runs",
-          "commands": "Reproduce"}
+          "commands": "Reproduce", "low-precision": "Low precision"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -155,7 +216,8 @@ def fill(text: str, name: str, lines: list[str], where: Path) -> str:
 
 
 def build(report: Path, docs: Path, declared: list, command: str = "fp-bench results") -> Path:
-    """Rewrites the tables of `report` from <docs>/*.json and <docs>/probes/*.json; `declared`: the matrix's
+    """Rewrites the tables of `report` from <docs>/*.json, <docs>/probes/*.json and <docs>/precision/*.json (fp-eval
+    --backend summaries, TASK__BACKEND.json); `declared`: the matrix's
     (task, method, seed) runs, those without a JSON listed as pending with the `command` that runs them."""
     runs, experts = load_results(docs)
     tasks = list(dict.fromkeys([r[0] for r in declared] + [k[0] for k in runs]))
@@ -163,7 +225,7 @@ def build(report: Path, docs: Path, declared: list, command: str = "fp-bench res
     tables = {"summary": summary_table(runs, experts, tasks), "protocol-figure": top5_table(runs, tasks),
               "probes": probe_table(load_probes(docs / "probes")), "runs": runs_table(runs, experts, tasks),
               "pending": pending or ["None: every declared run has a result."],
-              "commands": commands(runs, experts)}
+              "commands": commands(runs, experts), "low-precision": precision_table(load_precision(docs / "precision"))}
     text = report.read_text() if report.exists() else "# Results\n"
     for name, lines in tables.items():
         text = fill(text, name, lines, report)

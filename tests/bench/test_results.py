@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from flowpolicy.bench import results, results_matrix, results_report
+from flowpolicy.bench import results, results_matrix, results_report, results_stages
 from flowpolicy.bench.results import project_commands, run_lock
 from flowpolicy.bench.results_stages import EXPERT, Run, Settings, parse_run
 from flowpolicy.sim_worker.observation import ObsConfig
@@ -297,3 +297,46 @@ def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
     assert results.main(["--next", "--list"], data=_data()) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no next matrix is declared" in err[0]
+
+
+def _eval_summary(task: str, backend: str, successes: list[bool], precision: str | None = None) -> dict:
+    """An fp-eval --backend summary with the keys the low-precision table reads."""
+    return {"task": task, "episodes": [{"seed": i // 20, "episode": i % 20, "success": ok} for i, ok in enumerate(successes)],
+            "latency_ms": {"p50": {"eager": 9.0, "bf16": 5.0, "int8": 4.0}[backend]},
+            "policy": {"ckpt": f"runs/{task}.pt", "backend": backend, "precision": precision or (backend if backend != "eager" else "fp32")}}
+
+
+@pytest.mark.unit
+def test_wilson_interval():
+    lo, hi = results_report.wilson(59, 60)
+    assert (round(lo, 3), round(hi, 3)) == (0.911, 0.997)
+    assert results_report.wilson(0, 60)[0] == 0.0 and results_report.wilson(60, 60)[1] == pytest.approx(1.0)
+
+
+@pytest.mark.unit
+def test_the_low_precision_table_compares_each_precision_with_fp32s_interval(tmp_path):
+    folder = tmp_path / "precision"
+    folder.mkdir()
+    fp32 = [True] * 50 + [False] * 10
+    records = {"eager": fp32, "bf16": [True] * 49 + [False] * 11,            # one more failure: within
+               "int8": [True] * 30 + [False] * 30}                           # far below: outside
+    for backend, outcomes in records.items():
+        (folder / f"hammer__{backend}.json").write_text(json.dumps(_eval_summary("hammer", backend, outcomes)))
+    (folder / "door-open__eager.json").write_text(json.dumps(_eval_summary("door-open", "eager", [True] * 60)))
+    (folder / "door-open__int8.json").write_text(json.dumps(_eval_summary("door-open", "int8", [True] * 60, "fp32")))
+    lines = results_report.precision_table(results_report.load_precision(folder))
+    door, hammer = lines[2], lines[3]
+    assert "50/60 = 83.3% (95% CI 72.0-90.7)" in hammer
+    assert "49/60 = 81.7%, within; 1 episodes changed" in hammer and "30/60 = 50.0%, OUTSIDE; 20 episodes changed" in hammer
+    assert hammer.endswith("| 9.00 / 5.00 / 4.00 |")
+    assert "60/60 = 100.0%, within; 0 episodes changed; served fp32 (gate)" in door and "| - |" in door
+
+
+@pytest.mark.unit
+def test_a_low_precision_run_on_other_episodes_is_refused(tmp_path):
+    folder = tmp_path / "precision"
+    folder.mkdir()
+    (folder / "hammer__eager.json").write_text(json.dumps(_eval_summary("hammer", "eager", [True] * 60)))
+    (folder / "hammer__int8.json").write_text(json.dumps(_eval_summary("hammer", "int8", [True] * 40)))
+    with pytest.raises(results_stages.ResultsError, match="hammer: the int8 evaluation ran other episodes than fp32's"):
+        results_report.precision_table(results_report.load_precision(folder))
