@@ -54,8 +54,16 @@ def _compress_int8(model):
     except ImportError as e:
         raise LowPrecisionError("the int8 backend needs NNCF: pip install 'flowpolicy-serving[lowp]'") from e
     logging.getLogger("nncf").setLevel(logging.ERROR)  # its per-layer tables are not one log line
-    with contextlib.redirect_stdout(io.StringIO()):  # nor is its progress bar, which has no switch
-        return nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_ASYM)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # nor is its progress bar, which has no switch
+            return nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_ASYM)
+    except Exception as e:  # any failure means: serve fp32 instead, said in one line
+        raise LowPrecisionError(f"NNCF could not compress the weights: {type(e).__name__}: {_first_line(e)}") from None
+
+
+def _first_line(e: Exception) -> str:
+    """OpenVINO's and NNCF's messages span pages; the first line says what failed."""
+    return (str(e).strip().splitlines() or [""])[0]
 
 
 def _activations(precision: str, batch: int | None) -> str:
@@ -84,6 +92,8 @@ class OpenVinoPolicy:
             dynamic = ov.convert_model(io.BytesIO(export_onnx(policy)))
         except OnnxExportError as e:
             raise LowPrecisionError(str(e)) from None
+        except Exception as e:  # an operator OpenVINO cannot convert
+            raise LowPrecisionError(f"OpenVINO could not read the exported model: {_first_line(e)}") from None
         config = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(), "PERFORMANCE_HINT": "LATENCY"}
         core = ov.Core()
         requests = {}
@@ -93,8 +103,8 @@ class OpenVinoPolicy:
                 model = _compress_int8(model)
             try:
                 compiled = core.compile_model(model, "CPU", {**config, "INFERENCE_PRECISION_HINT": _activations(precision, batch)})
-            except RuntimeError as e:  # OpenVINO's messages span pages; the first line says what failed
-                raise LowPrecisionError(f"OpenVINO could not compile the {precision} model: {str(e).splitlines()[0]}") from None
+            except RuntimeError as e:
+                raise LowPrecisionError(f"OpenVINO could not compile the {precision} model: {_first_line(e)}") from None
             requests[batch] = compiled.create_infer_request()
         return cls(requests, precision, policy.spec.executed_steps, policy.spec.action_dim)
 

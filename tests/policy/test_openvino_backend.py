@@ -62,3 +62,14 @@ def test_unknown_precision_and_missing_runtime_are_one_line(folded, monkeypatch)
     monkeypatch.setitem(sys.modules, "nncf", None)
     with pytest.raises(LowPrecisionError, match="the int8 backend needs NNCF"):
         OpenVinoPolicy.build(folded, "int8")
+
+
+def test_a_compression_failure_is_one_line(folded, monkeypatch):
+    import nncf
+
+    def broken(model, **kwargs):
+        raise nncf.InternalError("weights of an unexpected layout\n  (internal details)")
+    monkeypatch.setattr(nncf, "compress_weights", broken)
+    with pytest.raises(LowPrecisionError) as e:
+        OpenVinoPolicy.build(folded, "int8")
+    assert str(e.value) == "NNCF could not compress the weights: InternalError: weights of an unexpected layout"
