@@ -51,7 +51,7 @@ class ServerMetrics:
             ["transport"], registry=r)
         self.model_info = Gauge(
             "flowpolicy_model_info", "Loaded model version: 1 if new episodes get it, 0 if it only finishes "
-            "running ones", ["model", "version", "method", "device", "task"], registry=r)
+            "running ones", ["model", "version", "method", "device", "task", "precision"], registry=r)
         self.episodes = Counter(
             "flowpolicy_episodes_total", "Episodes started, by the model version that serves them",
             ["model", "version"], registry=r)
@@ -65,7 +65,7 @@ class ServerMetrics:
 
     # ---- wiring ------------------------------------------------------------------------------
     def set_model_info(self, d: "ModelSpec") -> None:
-        self.model_info.labels(d.name, d.version, d.method, d.device, d.task).set(1 if d.current else 0)
+        self.model_info.labels(d.name, d.version, d.method, d.device, d.task, d.precision).set(1 if d.current else 0)
         self.episodes.labels(d.name, d.version)       # zero baselines, as for the request series
         if d.name not in self._models:
             for result in ("loaded", "refused"):
@@ -77,7 +77,7 @@ class ServerMetrics:
     def drop_model_info(self, d: "ModelSpec") -> None:
         """A version was unloaded: its info series goes away."""
         try:
-            self.model_info.remove(d.name, d.version, d.method, d.device, d.task)
+            self.model_info.remove(d.name, d.version, d.method, d.device, d.task, d.precision)
         except KeyError:
             pass
 

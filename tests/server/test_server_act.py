@@ -193,6 +193,7 @@ def test_metrics_expose_the_histograms_and_count_requests(server):
         assert f"# TYPE {name} histogram" in text
     assert 'flowpolicy_request_duration_seconds_bucket{le="0.00025",model="door-open",transport="grpc"}' in text
     assert 'flowpolicy_model_info{device="cpu",method="flowpolicy",model="door-open"' in text
+    assert metric_value(text, "flowpolicy_model_info", model="door-open", precision="fp32") == 1
     assert metric_value(text, "flowpolicy_queue_capacity", model="door-open") == 256
     ok0 = metric_value(text, "flowpolicy_requests_total", model="door-open", code="OK", transport="grpc")
     dur0 = metric_value(text, "flowpolicy_request_duration_seconds_count", model="door-open", transport="grpc")
