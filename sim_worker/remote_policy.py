@@ -45,7 +45,7 @@ class RemotePolicy:
     def describe(self) -> dict:
         i = self.info
         return {"kind": "remote", "server": self.client.target, "model": i.name, "version": i.version,
-                "method": i.method, "device": i.device, "n_points": i.n_points, "state_dim": i.state_dim,
+                "method": i.method, "device": i.device, "precision": i.precision, "n_points": i.n_points, "state_dim": i.state_dim,
                 "action_dim": i.action_dim, "n_obs_steps": i.n_obs_steps, "executed_steps": i.executed_steps,
                 "reconnects": int(getattr(self.session, "reconnects", 0)), "history_restarts": self.history_restarts}
 

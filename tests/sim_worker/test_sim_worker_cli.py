@@ -49,7 +49,7 @@ def test_runs_episodes_and_writes_json(server, tmp_path, capsys):
     assert {"success_rate", "episodes", "latency_ms", "task", "seeds"} <= set(s)
     assert s["n_episodes"] == 2 and all(e["length"] == 9 for e in s["episodes"])
     assert s["latency_ms"]["n"] == 6 and s["latency_ms"]["p50"] > 0
-    assert s["policy"]["kind"] == "remote" and s["policy"]["model"] == "door-open"
+    assert s["policy"]["kind"] == "remote" and s["policy"]["model"] == "door-open" and s["policy"]["precision"] == "fp32"
     assert s["history"] == "consecutive"  # the frames between calls go to the server as observe_only
     assert s["observation"]["n_points"] == 64 and s["workers"] == 1 and s["steps_per_s"] > 0
     line = capsys.readouterr().out.strip()
