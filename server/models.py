@@ -125,10 +125,11 @@ class ServedModel:
         return [out[i] for i in range(b)]
 
     def warm_up(self) -> float:
-        """Run batch 1 and the largest batch once (allocators, kernels); returns seconds; raises on NaN."""
+        """Run batch 1, 2 and the largest batch once (allocators, kernels; 2 stands for the sizes between, which
+        the bf16 / int8 runtimes run on their dynamic-batch model); returns seconds; raises on NaN."""
         s = self.spec
         t0 = time.monotonic()
-        for b in sorted({1, self.max_batch_size}):
+        for b in sorted({1, min(2, self.max_batch_size), self.max_batch_size}):
             payload = Payload(np.zeros((s.n_obs_steps, s.n_points, 3), np.float32),
                               np.zeros((s.n_obs_steps, s.state_dim), np.float32), noise_seed=0)
             outs = self.run_batch([payload] * b)
