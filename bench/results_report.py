@@ -162,7 +162,7 @@ def precision_table(evals: dict[str, dict[str, dict]]) -> list[str]:
     it lies in that interval, how many episodes changed outcome, what served (the gate may fall back to fp32)."""
     if not evals:
         return ["None yet."]
-    lines = ["| task | checkpoint | fp32 (eager) | bf16 | int8 | policy p50 ms fp32 / bf16 / int8 |",
+    lines = ["| task | checkpoint | fp32 (eager) | bf16 | int8 | policy p50 ms eager / bf16 / int8 |",
              "|---|---|---|---|---|---|"]
     for task, recs in sorted(evals.items()):
         ref = recs.get("eager")
