@@ -41,6 +41,9 @@ class FoldedConv1d(nn.Module):
         # Flattened window index = ci * k' + m, matching unfold's layout.
         self.register_buffer("weight", w.reshape(w.shape[0], -1).t().contiguous())  # (Ci * k', Co)
         self.register_buffer("bias", conv.bias.detach().clone() if conv.bias is not None else torch.zeros(w.shape[0]))
+        # Positions of the padded input that output j's window reads, windows concatenated: (Lo * k',).
+        windows = torch.arange(self.out_len)[:, None] * s + torch.arange(self.k)[None, :]
+        self.register_buffer("windows", windows.reshape(-1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, ci, length = x.shape
@@ -50,10 +53,10 @@ class FoldedConv1d(nn.Module):
             cols = x.reshape(b, 1, ci * length)
         else:
             xp = F.pad(x, self.pad) if any(self.pad) else x
-            # Window m of output j is xp[..., j * stride + m]: strided slices, stacked (B, Ci, Lo, k'). Same
-            # values as Tensor.unfold, but exportable to ONNX (unfold of a padded tensor is not).
-            span = (self.out_len - 1) * self.stride + 1
-            cols = torch.stack([xp[:, :, m : m + span : self.stride] for m in range(self.k)], dim=-1)
+            # Window m of output j is xp[..., j * stride + m]: one gather of every window's positions, (B, Ci, Lo * k').
+            # Same values as Tensor.unfold, but exportable to ONNX (unfold of a padded tensor is not), and one
+            # operator where k' strided slices and a stack were several (docs/serving.md, Low precision).
+            cols = xp[:, :, self.windows].reshape(b, ci, self.out_len, self.k)
             cols = cols.permute(0, 2, 1, 3).reshape(b, self.out_len, ci * self.k)
         return torch.addmm(self.bias, cols.reshape(-1, cols.shape[-1]), self.weight).reshape(b, self.out_len, -1).transpose(1, 2)
 
