@@ -20,11 +20,13 @@ class SinusoidalPosEmb(nn.Module):
         self.dim = dim
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        """t (B,) -> (B, dim)."""
+        """t (B,) -> (B, dim): float32, or t's dtype when t is a floating type (a bf16 network gets bf16). The
+        angles are computed in fp32 either way: bf16 cannot place sin / cos of angles up to the time scale."""
         half = self.dim // 2
         freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000) / (half - 1)))
         angles = t.float()[:, None] * freqs[None, :]
-        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+        emb = torch.cat([angles.sin(), angles.cos()], dim=-1)
+        return emb.to(t.dtype) if t.is_floating_point() else emb  # DDIM's timesteps are integers
 
 
 class Conv1dBlock(nn.Sequential):

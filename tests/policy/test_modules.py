@@ -63,3 +63,23 @@ def test_point_encoder_pooling_matches_amax_in_value_and_gradient():
     assert torch.equal(out, ref)
     for g, r in zip(grads, ref_grads):
         assert torch.allclose(g, r, rtol=1e-5, atol=1e-7)
+
+
+def test_a_bf16_network_runs_in_bf16_end_to_end():
+    """The time embedding follows a floating input's dtype (a bf16 copy of the network, as on a GPU), and stays
+    float32 for DDIM's integer timesteps."""
+    from flowpolicy.policy.fold import fold_policy
+    from flowpolicy.policy.unet import SinusoidalPosEmb
+    from tests.helpers import make_tiny_policy
+
+    emb = SinusoidalPosEmb(16)
+    assert emb(torch.tensor([3, 7])).dtype == torch.float32
+    assert emb(torch.tensor([0.5], dtype=torch.bfloat16)).dtype == torch.bfloat16
+    policy = make_tiny_policy()
+    folded, low = fold_policy(policy), fold_policy(policy).to(torch.bfloat16)
+    g = torch.Generator().manual_seed(0)
+    pts, pos, noise = torch.rand(2, 2, 64, 3, generator=g), torch.rand(2, 2, 9, generator=g), torch.randn(2, 4, 4, generator=g)
+    with torch.inference_mode():
+        ref = folded.predict_action(pts, pos, noise=noise)
+        out = low.predict_action(pts.bfloat16(), pos.bfloat16(), noise=noise.bfloat16())
+    assert out.dtype == torch.bfloat16 and 0 < (out.float() - ref).abs().max() < 0.1
