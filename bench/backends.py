@@ -88,7 +88,7 @@ def _openvino_plain(folded, mode: str):
 
     model = ov.convert_model(io.BytesIO(export_onnx(folded)))
     if mode == "int4":
-        nncf.set_log_level(logging.ERROR)
+        logging.getLogger("nncf").setLevel(logging.ERROR)  # not nncf.set_log_level: it re-levels other handlers
         with contextlib.redirect_stdout(io.StringIO()):
             model = nncf.compress_weights(
                 model, mode=nncf.CompressWeightsMode.INT4_SYM, ratio=1.0, group_size=128,

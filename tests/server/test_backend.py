@@ -40,6 +40,7 @@ def test_auto_falls_back_to_folded_when_the_export_fails(tiny_checkpoint, monkey
     def broken(policy):
         raise onnx_backend.OnnxExportError("ONNX export failed: simulated")
     monkeypatch.setattr(onnx_backend, "export_onnx", broken)
+    caplog.set_level("WARNING", logger="flowpolicy.policy.backends")  # the handler's level too, whatever set it
     model = ServedModel.load(tiny_checkpoint, name="a", device="cpu", max_batch_size=2)
     assert model.backend == "folded" and model.runtime is None
     assert "simulated" in caplog.text
@@ -55,7 +56,7 @@ def test_unknown_backend_is_refused(tiny_checkpoint):
 @pytest.mark.parametrize("precision", ["bf16", "int8"])
 def test_low_precision_is_served_once_it_passes_the_gate(tiny_checkpoint, precision, caplog):
     pytest.importorskip("openvino")
-    caplog.set_level("INFO")
+    caplog.set_level("INFO", logger="flowpolicy.policy.backends")
     onnx = ServedModel.load(tiny_checkpoint, name="o", device="cpu", max_batch_size=4, backend="onnx")
     lowp = ServedModel.load(tiny_checkpoint, name="l", device="cpu", max_batch_size=4, backend=precision)
     assert (lowp.backend, lowp.precision, lowp.description.precision) == (precision, precision, precision)
@@ -69,6 +70,7 @@ def test_low_precision_is_served_once_it_passes_the_gate(tiny_checkpoint, precis
 
 def test_low_precision_that_fails_the_gate_falls_back_to_fp32(tiny_checkpoint, caplog):
     pytest.importorskip("openvino")
+    caplog.set_level("WARNING", logger="flowpolicy.policy.backends")
     model = ServedModel.load(tiny_checkpoint, name="m", device="cpu", max_batch_size=2, backend="int8",
                              gate_tolerance=1e-9)
     assert (model.backend, model.precision, model.description.precision) == ("onnx", "fp32", "fp32")
@@ -84,6 +86,7 @@ def test_low_precision_that_cannot_be_built_falls_back_to_fp32(tiny_checkpoint, 
     def unavailable(policy, precision, **options):
         raise LowPrecisionError("OpenVINO could not compile the bf16 model: simulated")
     monkeypatch.setattr(backends.OpenVinoPolicy, "build", unavailable)
+    caplog.set_level("WARNING", logger="flowpolicy.policy.backends")
     model = ServedModel.load(tiny_checkpoint, name="m", device="cpu", max_batch_size=2, backend="bf16")
     assert (model.backend, model.precision, model.gate) == ("onnx", "fp32", None)
     assert "model m: serving fp32 instead of bf16: OpenVINO could not compile the bf16 model: simulated" in caplog.text
