@@ -17,6 +17,7 @@ import logging
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions, is_loopback
@@ -135,12 +136,15 @@ def load_one(path: Path, name: str, *, device: str, max_batch_size: int, backend
     one line). Also the loader of --models-dir and the AdminService, which load while serving."""
     from flowpolicy.server.models import ServedModel
 
+    t0 = time.monotonic()
     model = ServedModel.load(path, name=name, device=device, max_batch_size=max_batch_size, backend=backend, **gate)
+    load_s = time.monotonic() - t0
     warm_s = model.warm_up()
     d = model.description
-    log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s (%s), warm-up %.2fs",
-             name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps, d.action_dim,
-             d.version, model.backend, d.precision, warm_s)
+    # Where a load's time goes (read and validate, build the backend, warm up): what a hot reload waits for.
+    log.info("loaded %s: %s %s, %d points, state %d, action %d x %d, version %s, backend %s (%s), "
+             "load %.2fs, warm-up %.2fs", name, d.method, d.task or "-", d.n_points, d.state_dim, d.executed_steps,
+             d.action_dim, d.version, model.backend, d.precision, load_s, warm_s)
     return model
 
 
