@@ -14,10 +14,10 @@ import sys
 
 from flowpolicy.sim_worker.cli_common import add_obs_args, write_json
 from flowpolicy.sim_worker.seeding import LAYOUTS
-
-BACKENDS = ("auto", "onnx", "folded", "eager", "bf16", "int8")  # flowpolicy.policy.backends.BACKENDS (no torch here)
 from flowpolicy.user_errors import fail, user_errors
 from flowpolicy.v1.spec import ModelSpec
+
+BACKENDS = ("auto", "onnx", "folded", "eager", "bf16", "int8")  # flowpolicy.policy.backends.BACKENDS (no torch here)
 
 
 
