@@ -40,19 +40,29 @@ def test_backends_low_precision_rows_and_readme_table(tmp_path):
     out, readme = tmp_path / "be.json", tmp_path / "README.md"
     readme.write_text("# x\n<!-- fp-bench-backends:start -->\nSTALE-TABLE\n<!-- fp-bench-backends:end -->\ntail\n")
     assert cli.main(["backends", "--preset", "tiny", "--points", "32", "--batches", "1,32", "--runs", "3",
-                     "--no-compile", "--candidates", "--json", str(out), "--readme", str(readme)]) == 0
+                     "--no-compile", "--json", str(out), "--readme", str(readme)]) == 0
     r = json.loads(out.read_text())
-    chosen, rejected = {"bf16", "int8"}, {"ort-int8-dynamic", "torch-bf16-autocast", "openvino-fp32", "openvino-int4"}
     for row in r["batches"].values():
-        assert set(row) == {"eager", "folded", "onnx"} | chosen | rejected
-        for name in chosen | {"ort-int8-dynamic", "torch-bf16-autocast"}:
-            assert 0 < row[name]["max_abs_diff"] < 0.1  # low precision: close, not exact
-        assert row["openvino-fp32"]["max_abs_diff"] < 1e-4
-    assert all(r["startup_s"][k] > r["startup_s"]["folded"] for k in chosen) and set(r["rss_growth_mb"]) >= chosen
-    assert isinstance(r["machine"]["cpu_units"], list)
+        assert set(row) == {"eager", "folded", "onnx", "bf16", "int8"}
+        assert all(0 < row[name]["max_abs_diff"] < 0.1 for name in ("bf16", "int8"))  # close, not exact
+    assert all(r["startup_s"][k] > r["startup_s"]["folded"] for k in ("bf16", "int8"))
+    assert {"onnx", "bf16", "int8"} <= set(r["rss_growth_mb"]) and isinstance(r["machine"]["cpu_units"], list)
     text = readme.read_text()
     assert "STALE-TABLE" not in text and text.endswith("<!-- fp-bench-backends:end -->\ntail\n")
     assert "| int8 | int8 weights |" in text and "Measured by `fp-bench backends --preset tiny" in text
+
+
+@pytest.mark.slow
+def test_backends_candidates_are_the_designs_not_kept(tmp_path):
+    pytest.importorskip("openvino")
+    out = tmp_path / "be.json"
+    assert cli.main(["backends", "--preset", "tiny", "--points", "32", "--batches", "1,4", "--runs", "3",
+                     "--no-compile", "--candidates", "--json", str(out)]) == 0
+    rejected = {"ort-int8-dynamic", "torch-bf16-autocast", "openvino-fp32", "openvino-int4"}
+    for row in json.loads(out.read_text())["batches"].values():
+        assert set(row) == {"eager", "folded", "onnx", "bf16", "int8"} | rejected
+        assert all(0 < row[name]["max_abs_diff"] < 0.1 for name in ("ort-int8-dynamic", "torch-bf16-autocast"))
+        assert row["openvino-fp32"]["max_abs_diff"] < 1e-4
 
 
 def test_train_speed_runs_the_training_loop(tmp_path):
