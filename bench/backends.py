@@ -27,7 +27,7 @@ import torch
 
 from flowpolicy.policy.allocator import release_freed_memory
 from flowpolicy.policy.fold import fold_policy
-from flowpolicy.policy.onnx_backend import OnnxPolicy, export_onnx
+from flowpolicy.policy.onnx_backend import OnnxPolicy, export_onnx, open_session
 from flowpolicy.policy.openvino_backend import LowPrecisionError, OpenVinoPolicy
 
 from .nfe import example_inputs, make_policies
@@ -62,18 +62,13 @@ def _rss_mb() -> float:
 
 def _ort_int8_dynamic(folded):
     """ONNX Runtime's dynamic quantization (int8 weights, activations quantized per call)."""
-    import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with tempfile.TemporaryDirectory() as d:
         src, dst = Path(d, "fp32.onnx"), Path(d, "int8.onnx")
         src.write_bytes(export_onnx(folded))
         quantize_dynamic(src, dst, weight_type=QuantType.QInt8)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = torch.get_num_threads(), 1
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        opts.log_severity_level = 3
-        session = ort.InferenceSession(dst.read_bytes(), opts, providers=["CPUExecutionProvider"])
+        session = open_session(dst.read_bytes())  # the same session options as the onnx backend's
     return lambda p, a, n: session.run(None, {"points": p, "agent_pos": a, "noise": n})[0]
 
 

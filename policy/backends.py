@@ -74,12 +74,13 @@ def build_backend(policy: Policy, backend: str = "auto", device: str = "cpu", *,
 def _low_precision(folded: Policy, precision: str, name: str, static_batches: tuple[int, ...], tolerance: float,
                    gate_data: str | None) -> tuple[OpenVinoPolicy | None, GateResult | None]:
     """The OpenVINO policy at `precision` if it passes the gate, else None (one log line), and the verdict."""
+    # The observations first: a --gate-data that does not fit is refused before the seconds of compression.
+    obs = dataset_observations(folded, gate_data) if gate_data else synthetic_observations(folded)
     try:
         lowp = OpenVinoPolicy.build(folded, precision, static_batches=static_batches)
     except LowPrecisionError as e:
         log.warning("model %s: serving fp32 instead of %s: %s", name, precision, e)
         return None, None
-    obs = dataset_observations(folded, gate_data) if gate_data else synthetic_observations(folded)
 
     def fp32(points, agent_pos, noise):
         with torch.inference_mode():

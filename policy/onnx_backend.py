@@ -65,6 +65,22 @@ def export_onnx(policy: Policy) -> bytes:
     return buf.getvalue()
 
 
+def open_session(model: bytes, threads: int | None = None):
+    """An ONNX Runtime CPU session on a serialized model, with `threads` intra-op threads (default: torch's)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads or torch.get_num_threads()
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Idle pool threads would spin waiting for work; on a shared host that steals the cores other
+    # processes (and the batcher's own thread) need, the way spinning OpenMP threads do.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.log_severity_level = 3
+    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+
+
 class OnnxPolicy:
     def __init__(self, session, executed_steps: int, action_dim: int):
         self.session = session
@@ -75,22 +91,12 @@ class OnnxPolicy:
     def build(cls, policy: Policy, threads: int | None = None, check: bool = True, atol: float = 1e-4) -> "OnnxPolicy":
         """Export `policy` (CPU) and open a session with `threads` intra-op threads (default: torch's)."""
         try:
-            import onnxruntime as ort
+            import onnxruntime  # noqa: F401 (open_session's; checked here for one clear line)
         except ImportError as e:
             raise OnnxExportError("the onnx backend needs the onnxruntime package (pip install onnxruntime)") from e
         if next(policy.parameters()).device.type != "cpu":
             raise OnnxExportError("the onnx backend runs on the CPU; use the folded backend on a GPU")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads or torch.get_num_threads()
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        # Idle pool threads would spin waiting for work; on a shared host that steals the cores other
-        # processes (and the batcher's own thread) need, the way spinning OpenMP threads do.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        opts.log_severity_level = 3
-        session = ort.InferenceSession(export_onnx(policy), opts, providers=["CPUExecutionProvider"])
-        out = cls(session, policy.spec.executed_steps, policy.spec.action_dim)
+        out = cls(open_session(export_onnx(policy), threads), policy.spec.executed_steps, policy.spec.action_dim)
         if check:
             out._check(policy, atol)
         return out
