@@ -30,7 +30,12 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         decay = ema_decay(self.step, self.power, self.max_decay)
         self.step += 1
-        for ema_p, p in zip(self.model.parameters(), model.parameters()):
-            ema_p.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
+        ema_params = list(self.model.parameters())
+        params = [p.detach() for p in model.parameters()]
+        # One fused update over every tensor (a loop of per-tensor ops costs more than the arithmetic)
+        if decay == 0.0:
+            torch._foreach_copy_(ema_params, params)
+        else:
+            torch._foreach_lerp_(ema_params, params, 1.0 - decay)
         for ema_b, b in zip(self.model.buffers(), model.buffers()):
             ema_b.copy_(b)

@@ -14,6 +14,8 @@ from .config import NetworkConfig
 class PointEncoder(nn.Module):
     """xyz (B, N, 3) -> (B, point_out_dim). Max-pooling makes it invariant to point order and count."""
 
+    ARGMAX_CHUNK = 16   # clouds per forward pass when finding the arg-max points (docs/training.md)
+
     def __init__(self, point_dims: tuple[int, ...], out_dim: int):
         super().__init__()
         layers: list[nn.Module] = []
@@ -23,13 +25,44 @@ class PointEncoder(nn.Module):
             d_in = d
         self.mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(nn.Linear(d_in, out_dim), nn.LayerNorm(out_dim))
+        self.argmax_backward = True   # False: autograd through the whole cloud (fp-bench train's reference)
+        # True: the arg-max points are found in bfloat16 (their values and gradients stay fp32), so a channel
+        # may take a point within bf16 rounding of its true maximum (fp-train --precision bf16)
+        self.argmax_search_bf16 = False
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        # max with indices, as DP3's torch.max(x, 1)[0]: its backward scatters the gradient to the arg-max
-        # points, where amax's compares the whole (B, N, C) activation with the maximum again (eq, mul, sum):
-        # ~1/4 of the encoder's forward+backward, ~1/6 of a cpu-small training step. Same forward; the same
-        # gradient except at exact ties of positive activations (ties at 0 get no gradient through the ReLU).
+        if self.training and self.argmax_backward and torch.is_grad_enabled():
+            return self.projection(self._pooled_for_training(points))
+        # max with indices, as DP3's torch.max(x, 1)[0] (amax's backward compares the whole activation again).
         return self.projection(self.mlp(points).max(dim=-2).values)
+
+    def _pooled_for_training(self, points: torch.Tensor) -> torch.Tensor:
+        """The max-pooled features (B, C) of points (B, N, 3), with autograd through the arg-max points only.
+
+        The MLP is per point, so only the points that are some channel's maximum receive any gradient (a small
+        part of the cloud: docs/training.md). The whole cloud runs forward without autograd to find them; only those
+        points (unique per cloud) run again with autograd, and each channel takes its value from its own
+        arg-max point. Values and gradients are those of max-pooling the whole cloud, ties aside as with any
+        max; the backward touches only those points' activations.
+        """
+        b, n = points.shape[:2]
+        with torch.no_grad():
+            # A few clouds at a time, so that each level's activations stay in the CPU's cache.
+            with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=self.argmax_search_bf16):
+                arg = torch.cat([self._arg_max_points(chunk) for chunk in points.split(self.ARGMAX_CHUNK)])  # (B, C)
+            key = arg + n * torch.arange(b, device=points.device).unsqueeze(1)    # (B, C) row of (B*N, 3)
+            rows, where = torch.unique(key, return_inverse=True)                  # (M,), (B, C) into rows
+        return self.mlp(points.reshape(b * n, -1)[rows]).gather(0, where)          # (M, C) -> (B, C)
+
+
+    def _arg_max_points(self, points: torch.Tensor) -> torch.Tensor:
+        """points (b, N, 3) -> (b, C): the index of each channel's maximum point, without autograd."""
+        h, layers = points, list(self.mlp)
+        for i in range(0, len(layers), 3):                 # (Linear, LayerNorm, ReLU) per level
+            h = layers[i + 1](layers[i](h))
+            if i + 3 < len(layers):
+                h = h.relu_()                              # the last ReLU moves no arg-max: skipped
+        return h.max(dim=-2).indices
 
 
 class StateEncoder(nn.Module):

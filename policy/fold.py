@@ -15,14 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .live_conv import live_taps
 from .policy import Policy
-
-
-def live_taps(length: int, kernel: int, stride: int, padding: int) -> tuple[int, int, int]:
-    """-> (first live tap, last live tap, output length) of a Conv1d on inputs of `length` positions."""
-    out_len = (length + 2 * padding - kernel) // stride + 1
-    live = [m for m in range(kernel) if any(0 <= j * stride + m - padding < length for j in range(out_len))]
-    return live[0], live[-1], out_len
 
 
 class FoldedConv1d(nn.Module):

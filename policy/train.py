@@ -20,8 +20,13 @@ from .checkpoint import save_checkpoint
 from .config import PolicyConfig
 from .dataset import ReplayData
 from .ema import EMA
+from .encoder import PointEncoder
+from .live_conv import LiveTapConv1d
 from .policy import Policy
 from .windows import window_indices
+
+
+PRECISIONS = ("fp32", "bf16", "bf16-autocast")
 
 
 @dataclass(frozen=True)
@@ -37,8 +42,18 @@ class TrainConfig:
     eval_every: int = 250
     val_episodes: int = 1
     device: str = "cpu"
+    # "bf16": the point encoder finds its arg-max points in bfloat16 (everything else stays fp32);
+    # "bf16-autocast": every forward pass under bfloat16 autocast (slower on the CPU: docs/training.md).
+    precision: str = "fp32"
+    # "reference": autograd through every point, stock convolutions and AdamW, for fp-bench train's
+    # side-by-side figure; "fast" computes the same gradients for less (docs/training.md).
+    kernels: str = "fast"
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.kernels not in ("fast", "reference"):
+            raise ValueError(f"kernels must be 'fast' or 'reference', got {self.kernels!r}")
         for name in ("steps", "batch_size", "ckpt_every", "eval_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -128,8 +143,10 @@ def train(
     policy.fit_normalizers(torch.from_numpy(data.data["point_cloud"][..., :3]),
                            torch.from_numpy(data.data["state"]), torch.from_numpy(data.data["action"]))
     policy.to(device).train()
+    _use_kernels(policy, tc.kernels, tc.precision)
     ema = EMA(policy)
-    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay)
+    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay,
+                            fused=tc.kernels == "fast" or None)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: cosine_with_warmup(s, tc.warmup_steps, tc.steps))
     step, elapsed, history = 0, 0.0, []
     state_path = out.with_name(out.name + ".state")
@@ -164,7 +181,8 @@ def train(
     t0 = time.perf_counter() - elapsed
     while step < tc.steps:
         rows = _batch_rows(step, len(windows), tc.batch_size, tc.seed)
-        terms = policy.compute_loss(*windows.batch(rows, device), generator=g, ema_policy=ema.model)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.precision == "bf16-autocast"):
+            terms = policy.compute_loss(*windows.batch(rows, device), generator=g, ema_policy=ema.model)
         opt.zero_grad(set_to_none=True)
         terms.loss.backward()
         opt.step(); sched.step(); ema.update(policy)
@@ -188,6 +206,15 @@ def train(
     bar.close()
     val_mse = history[-1].get("val_mse") if history else None
     return TrainResult(path=out, steps=step, seconds=elapsed, final_loss=loss_avg or 0.0, val_mse=val_mse, history=history)
+
+
+def _use_kernels(policy: Policy, kernels: str, precision: str) -> None:
+    for m in policy.modules():
+        if isinstance(m, PointEncoder):
+            m.argmax_backward = kernels == "fast"
+            m.argmax_search_bf16 = precision == "bf16"
+        elif isinstance(m, LiveTapConv1d):
+            m.live = kernels == "fast"
 
 
 def _batch_rows(step: int, n: int, batch_size: int, seed: int) -> torch.Tensor:

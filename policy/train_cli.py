@@ -14,7 +14,7 @@ from .allocator import retain_freed_memory
 from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
-from .train import TrainConfig, split_episodes, train
+from .train import PRECISIONS, TrainConfig, split_episodes, train
 
 
 def resolve_device(name: str) -> str:
@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch intra-op threads")
+    p.add_argument("--precision", default="fp32", choices=PRECISIONS[:2],
+                   help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
+                        "with AMX or AVX512-BF16 (values, gradients, weights and optimizer state stay fp32)")
     p.add_argument("--resume", action="store_true", help="continue from <out>.state if present")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -113,7 +116,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
             steps = epochs * max(1, n_windows // max(1, min(batch_size, n_windows)))
         tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(warmup, steps),
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
-                         val_episodes=args.val_episodes, device=resolve_device(args.device))
+                         val_episodes=args.val_episodes, device=resolve_device(args.device), precision=args.precision)
     except (DatasetError, ValueError) as e:
         return fail("fp-train", str(e))
     task = args.task or data.attrs.get("task", "unknown")

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from .config import NetworkConfig
+from .live_conv import LiveTapConv1d
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -34,7 +35,7 @@ class Conv1dBlock(nn.Sequential):
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int):
         super().__init__(
-            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            LiveTapConv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, c_out),
             nn.Mish(),
         )
@@ -50,7 +51,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.out_channels = c_out
         # FiLM: predicts a per-channel scale and bias from the condition.
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.residual_conv = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.residual_conv = LiveTapConv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x (B, c_in, T), cond (B, cond_dim) -> (B, c_out, T)."""
@@ -78,7 +79,7 @@ class ConditionalUnet1D(nn.Module):
             self.down_modules.append(nn.ModuleList([
                 ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g),
                 ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g),
-                nn.Conv1d(c_out, c_out, 3, 2, 1) if not last else nn.Identity(),
+                LiveTapConv1d(c_out, c_out, 3, 2, 1) if not last else nn.Identity(),
             ]))
         mid = dims[-1]
         self.mid_modules = nn.ModuleList([
@@ -93,7 +94,7 @@ class ConditionalUnet1D(nn.Module):
                 nn.ConvTranspose1d(c_in, c_in, 4, 2, 1),
             ]))
         start = net.down_dims[0]
-        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g), nn.Conv1d(start, action_dim, 1))
+        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g), LiveTapConv1d(start, action_dim, 1))
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         """sample (B, T, Da), timestep (B,) network time, global_cond (B, Dc) -> (B, T, Da)."""

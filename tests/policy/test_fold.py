@@ -3,15 +3,8 @@ import torch
 from torch import nn
 
 from flowpolicy.policy.config import make_config
-from flowpolicy.policy.fold import FoldedConv1d, FoldedConvTranspose1d, count_weights, fold_policy, live_taps
+from flowpolicy.policy.fold import FoldedConv1d, FoldedConvTranspose1d, count_weights, fold_policy
 from flowpolicy.policy.policy import Policy
-
-
-def test_live_taps():
-    assert live_taps(1, 5, 1, 2) == (2, 2, 1)  # only the centre tap at length 1
-    assert live_taps(2, 5, 1, 2) == (1, 3, 2)
-    assert live_taps(4, 5, 1, 2) == (0, 4, 4)
-    assert live_taps(2, 3, 2, 1) == (1, 2, 1)  # the downsampling conv from length 2
 
 
 @pytest.mark.parametrize("length", [1, 2, 3, 4, 7])

@@ -50,19 +50,35 @@ def test_gradients_reach_every_parameter():
     assert missing == []
 
 
-def test_point_encoder_pooling_matches_amax_in_value_and_gradient():
-    # The max-with-indices pooling is a faster backward, not a different model: the same output and
-    # parameter gradients as pooling with amax (random inputs have no ties of positive activations).
+@pytest.mark.parametrize("clouds", [3, PointEncoder.ARGMAX_CHUNK + 5])
+def test_point_encoder_training_pooling_matches_amax_in_value_and_gradient(clouds):
+    # Training runs autograd through the arg-max points only, and evaluation max-with-indices: faster
+    # backwards, not a different model. Both give the output and parameter gradients of pooling the whole
+    # cloud with amax (random inputs have no ties of positive activations), over more clouds than one
+    # arg-max chunk too.
     torch.manual_seed(0)
     enc = PointEncoder((16, 32), 8)
-    pts = torch.randn(3, 200, 3)
-    out = enc(pts)
-    grads = torch.autograd.grad(out.square().sum(), list(enc.parameters()))
+    pts = torch.randn(clouds, 200, 3)
     ref = enc.projection(enc.mlp(pts).amax(dim=-2))
     ref_grads = torch.autograd.grad(ref.square().sum(), list(enc.parameters()))
-    assert torch.equal(out, ref)
-    for g, r in zip(grads, ref_grads):
-        assert torch.allclose(g, r, rtol=1e-5, atol=1e-7)
+    for training in (True, False):
+        enc.train(training)
+        out = enc(pts)
+        grads = torch.autograd.grad(out.square().sum(), list(enc.parameters()))
+        assert torch.allclose(out, ref, rtol=1e-5, atol=1e-6)
+        for g, r in zip(grads, ref_grads):
+            assert torch.allclose(g, r, rtol=1e-4, atol=1e-6)
+
+
+def test_point_encoder_training_path_is_only_taken_with_autograd():
+    torch.manual_seed(0)
+    enc = PointEncoder((16, 32), 8).train()
+    pts = torch.randn(2, 50, 3)
+    with torch.no_grad():
+        assert torch.equal(enc(pts), enc.projection(enc.mlp(pts).max(dim=-2).values))
+    enc.argmax_backward = False                 # the reference path fp-bench train compares with
+    out = enc(pts)
+    assert torch.equal(out, enc.projection(enc.mlp(pts).max(dim=-2).values))
 
 
 def test_a_bf16_network_runs_in_bf16_end_to_end():

@@ -179,3 +179,33 @@ def test_fp_train_on_a_directory_of_episodes_and_only_the_successful_ones(tmp_pa
     capsys.readouterr()
     assert train_cli.main(["--data", str(rec), "--only-successful", *args]) == 2
     assert "none of its 4 datasets has attrs success true" in capsys.readouterr().err
+
+
+def test_fast_kernels_train_like_the_reference_ones(toy, tmp_path):
+    # The arg-max points' backward, live-tap convolutions and fused AdamW compute the same gradients as the
+    # stock path: a few steps from the same seed end at the same weights up to float rounding.
+    data = read_dataset(toy)
+    cfg = make_config("tiny", n_points=32, state_dim=9, action_dim=4)
+    runs = {k: train(data, cfg, TrainConfig(steps=6, batch_size=16, warmup_steps=1, ckpt_every=6, eval_every=6, kernels=k),
+                     tmp_path / f"{k}.pt", task="toy", progress=False) for k in ("fast", "reference")}
+    fast, ref = _weights(runs["fast"].path), _weights(runs["reference"].path)
+    assert all(torch.allclose(fast[k], ref[k], atol=1e-4) for k in ref)
+    assert runs["fast"].final_loss == pytest.approx(runs["reference"].final_loss, rel=1e-3)
+    assert load_checkpoint(runs["fast"].path).provenance["train"]["kernels"] == "fast"
+
+
+def test_bf16_training_keeps_fp32_weights_and_learns(toy, tmp_path, capsys):
+    out = tmp_path / "b.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "8",
+                           "--batch-size", "16", "--no-progress", "--n-points", "16", "--precision", "bf16"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.provenance["train"]["precision"] == "bf16"
+    assert all(v.dtype == torch.float32 for v in ck.policy.state_dict().values() if v.is_floating_point())
+    assert "held-out action MSE=" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        train_cli.main(["--data", str(toy), "--out", str(out), "--precision", "fp8"])
+    assert "invalid choice" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="precision must be one of"):
+        TrainConfig(precision="fp16")
+    with pytest.raises(ValueError, match="kernels must be"):
+        TrainConfig(kernels="turbo")
