@@ -130,12 +130,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("replay", help="a candidate checkpoint's chunks against those served in fp-serve --record "
                    "episodes (fp-bench replay --help)", add_help=False)
 
-    tr = sub.add_parser("train", help="training-loop steps/s of the CPU presets")
-    tr.add_argument("--presets", default="cpu-small,cpu-base")
+    tr = sub.add_parser("train", help="training-loop steps/s and held-out MSE of the training candidates")
+    tr.add_argument("--presets", default="cpu-small")
     tr.add_argument("--points", type=int, default=512)
     tr.add_argument("--batch-size", type=int, default=64)
     tr.add_argument("--steps", type=int, default=20)
     tr.add_argument("--methods", default="flowpolicy")
+    tr.add_argument("--candidates", default="reference,fast,fast-bf16",
+                    help="comma-separated, the first is the baseline of the ratios: reference, fast, fast-bf16")
+    tr.add_argument("--data", help="a demo dataset (fp-collect output): real held-out MSE (default: generated data)")
+    tr.add_argument("--eval-every", type=int, help="steps between held-out MSE points (default: once, at the end)")
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--rounds", type=int, default=3, help="interleaved speed rounds per candidate (median)")
+    tr.add_argument("--round-steps", type=int, default=20, help="steps per speed round")
     tr.add_argument("--json")
     return p
 
@@ -152,7 +159,8 @@ def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2)
         "throughput": throughput.run(preset, 512, threads, (1, 8, 32) if q else (1, 8, 32, 64), 1.5 if q else 6.0,
                                      1 if q else 2, plot),
         "pipeline": obs_pipeline.run(steps=30 if q else 200),
-        "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20),
+        "train": train_speed.run(("cpu-small",) if q else ("cpu-small", "cpu-base"), steps=3 if q else 20,
+                                 candidates=("fast",), rounds=1, round_steps=3 if q else 20),
     }
 
 
@@ -220,9 +228,15 @@ def _main(argv: list[str] | None) -> int:
     elif args.cmd == "all":
         result = run_all(args.quick, args.preset, args.plot, args.server_threads)
     elif args.cmd == "train":
+        from flowpolicy.policy.dataset import DatasetError
+
         from . import train_speed
-        result = train_speed.run(args.presets.split(","), args.points, args.batch_size, args.steps,
-                                 args.methods.split(","))
+        try:
+            result = train_speed.run(args.presets.split(","), args.points, args.batch_size, args.steps,
+                                     args.methods.split(","), args.candidates.split(","), args.data, args.eval_every,
+                                     args.lr, args.rounds, args.round_steps)
+        except (ValueError, DatasetError) as e:
+            return fail("fp-bench train", str(e))
     else:  # pragma: no cover - argparse enforces the choices
         raise AssertionError(args.cmd)
     result["machine"] = _machine()

@@ -70,7 +70,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
     rec = {"name": name, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"],
            **flow_settings(header["config"]), "crop": (header.get("obs_meta") or {}).get("crop"),
-           "train_seconds": prov["train_seconds"],
+           "train_seconds": prov["train_seconds"], "precision": tc.get("precision", "fp32"),
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
                           "layout_stream": "validation"},

@@ -32,6 +32,7 @@ SETTINGS = {
     "lr": 1e-3, "warmup": 200,
     "rollout_episodes": 10,     # simulator episodes at each eval point (the paper's top-5 figure); 0: none
     "delta_t": 0.25,            # FlowPolicy's consistency time gap (DDIM ignores it)
+    "precision": "fp32",        # fp-train --precision (bf16: the encoder's arg-max search in bfloat16)
 }
 
 # TASK/METHOD/sSEED, in priority order: a session that runs out of time leaves the tail pending and a later

@@ -126,7 +126,7 @@ def probe_table(probes: list[dict]) -> list[str]:
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {table} | {p['train_seed']} | {p['steps']} | "
                    f"{p['batch_size']} | {p['lr']:g} | {flow if p['method'] == 'flowpolicy' else '-'} | "
                    f"{100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
-                   f"{p['train_seconds'] / 60:.1f} min |")
+                   f"{p['train_seconds'] / 60:.1f} min{', ' + p['precision'] if p.get('precision', 'fp32') != 'fp32' else ''} |")
     return out
 
 

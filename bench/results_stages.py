@@ -55,6 +55,8 @@ def _check(s) -> None:
     if bad or not s.lr > 0 or not s.eval_seeds:
         raise ValueError("bad settings: " + ", ".join(f"{k} {getattr(s, k)}" for k in bad or ("lr", "eval_seeds")))
     ConsistencyConfig(delta_t=s.delta_t)     # the policy's own check of its range
+    if s.precision not in ("fp32", "bf16"):
+        raise ValueError(f"bad settings: precision {s.precision!r} (fp32 or bf16)")
 
 
 # What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.
@@ -101,7 +103,8 @@ def train_argv(run: Run, s: Settings, data: Path, ckpt: Path) -> list[str]:
             str(s.steps), "--batch-size", str(s.batch_size), "--seed", str(run.seed), "--n-points", str(s.n_points),
             "--val-episodes", "1", "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--lr", f"{s.lr:g}",
             "--warmup", str(s.warmup), "--no-progress", "--resume", *(rollouts if s.rollout_episodes else []),
-            *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else [])]
+            *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else []),
+            *(["--precision", s.precision] if s.precision != "fp32" else [])]
 
 
 def eval_argv(run: Run, s: Settings, ckpt: Path, out: Path) -> list[str]:
@@ -200,9 +203,10 @@ def differences(header: dict, train: list[str]) -> str:
     from flowpolicy.policy.train_cli import build_parser
     a, prov, tc = build_parser().parse_args(train), header["provenance"], header["provenance"]["train"]
     had = {"method": header.get("method"), "preset": header["config"].get("preset"), "steps": prov.get("steps"),
-           "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed")}
+           "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed"),
+           "precision": tc.get("precision", "fp32")}
     want = {"method": a.method, "preset": a.preset, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
-            "warmup": min(a.warmup, a.steps), "seed": a.seed}
+            "warmup": min(a.warmup, a.steps), "seed": a.seed, "precision": a.precision}
     if a.method == "flowpolicy":             # DDIM has no consistency pairs
         had.update(flow_settings(header["config"]))
         want.update({k: getattr(a, k) for k in FLOW_FIELDS})

@@ -1,7 +1,15 @@
-"""fp-bench train: optimizer steps per second of the training loop for each CPU preset.
+"""fp-bench train: optimizer steps per second of the training loop, and the held-out action MSE at equal
+steps, for each training candidate side by side in one run.
 
-Runs the real training loop (`flowpolicy.policy.train.train`) on a generated dataset of the size of 10
-Metaworld demos, so the figure includes batching, the encoder, both consistency branches and EMA.
+Runs the real training loop (`flowpolicy.policy.train.train`, with fp-train's heap-kept allocator) on a
+dataset: a generated one of the size of 10 Metaworld demos, or `--data` (then the held-out MSE is that of
+the real held-out demo). Each candidate trains `steps` steps once (its held-out MSE curve); the speed is the
+median of `rounds` short runs of `round_steps` steps, the candidates interleaved so that a machine whose speed
+drifts during the run moves them alike. Candidates (`KERNELS`, `TrainConfig.precision`):
+  reference   autograd through every point of the cloud, stock convolutions and AdamW, fp32
+  fast        the arg-max points' backward, live-tap convolutions, fused AdamW: the same gradients, fp32
+  fast-bf16   fast, the arg-max points found in bfloat16 (fp-train --precision bf16)
+  autocast-bf16  fast, every forward pass under bfloat16 autocast (slower: not an fp-train option)
 """
 from __future__ import annotations
 
@@ -12,12 +20,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowpolicy.policy.allocator import retain_freed_memory
 from flowpolicy.policy.config import make_config
 from flowpolicy.policy.dataset import DatasetWriter, read_dataset
 from flowpolicy.policy.train import TrainConfig, train
 
+CANDIDATES = {
+    "reference": {"kernels": "reference", "precision": "fp32"},
+    "fast": {"kernels": "fast", "precision": "fp32"},
+    "fast-bf16": {"kernels": "fast", "precision": "bf16"},
+    "autocast-bf16": {"kernels": "fast", "precision": "bf16-autocast"},
+}
 
-def synthetic_dataset(path: Path, n_points: int, episodes: int = 10, length: int = 200, seed: int = 0) -> Path:
+
+def synthetic_dataset(path: Path, n_points: int, episodes: int = 11, length: int = 200, seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
     w = DatasetWriter(path, {"task": "synthetic"})
     for _ in range(episodes):
@@ -26,21 +42,48 @@ def synthetic_dataset(path: Path, n_points: int, episodes: int = 10, length: int
     return path
 
 
-def run(presets=("cpu-small", "cpu-base"), n_points: int = 512, batch_size: int = 64, steps: int = 20,
-        methods=("flowpolicy",)) -> dict:
+def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps: int = 20,
+        methods=("flowpolicy",), candidates=("reference", "fast"), data: str | None = None,
+        eval_every: int | None = None, lr: float = 1e-3, rounds: int = 3, round_steps: int = 20) -> dict:
+    unknown = sorted(set(candidates) - set(CANDIDATES))
+    if unknown:
+        raise ValueError(f"unknown training candidate(s) {', '.join(unknown)}; choose from {', '.join(CANDIDATES)}")
+    retain_freed_memory()
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        data = read_dataset(synthetic_dataset(Path(tmp) / "d.zarr", n_points))
+        replay = read_dataset(data if data else synthetic_dataset(Path(tmp) / "d.zarr", n_points))
+        n_points = min(n_points, replay.data["point_cloud"].shape[1])
         for preset in presets:
             for method in methods:
-                cfg = make_config(preset, n_points=n_points, state_dim=9, action_dim=4, method=method)
-                tc = TrainConfig(steps=steps, batch_size=batch_size, warmup_steps=0, val_episodes=0,
-                                 ckpt_every=steps, eval_every=steps)
-                t0 = time.perf_counter()
-                res = train(data, cfg, tc, Path(tmp) / f"{preset}-{method}.pt", task="synthetic", progress=False)
-                results.append({
-                    "preset": preset, "method": method, "n_points": n_points, "batch_size": batch_size,
-                    "steps": steps, "steps_per_s": steps / res.seconds, "ms_per_step": 1000 * res.seconds / steps,
-                    "wall_s": time.perf_counter() - t0,
-                })
-    return {"threads": torch.get_num_threads(), "runs": results}
+                cfg = make_config(preset, n_points=n_points, state_dim=replay.data["state"].shape[1],
+                                  action_dim=replay.data["action"].shape[1], method=method)
+                def timed(name: str, n: int, eval_every_: int):
+                    tc = TrainConfig(steps=n, batch_size=batch_size, lr=lr, warmup_steps=min(200, n // 10),
+                                     val_episodes=1, ckpt_every=n, eval_every=eval_every_, **CANDIDATES[name])
+                    return train(replay, cfg, tc, Path(tmp) / f"{preset}-{method}-{name}.pt", task="synthetic",
+                                 progress=False)
+
+                ms = {name: [] for name in candidates}
+                for _ in range(rounds):
+                    for name in candidates:
+                        ms[name].append(1000 * timed(name, round_steps, round_steps).seconds / round_steps)
+                base = None
+                for name in candidates:
+                    t0 = time.perf_counter()
+                    res = timed(name, steps, eval_every or steps)
+                    row = {
+                        "preset": preset, "method": method, "candidate": name, **CANDIDATES[name],
+                        "n_points": n_points, "batch_size": batch_size, "steps": steps,
+                        "ms_per_step": float(np.median(ms[name])), "ms_per_step_rounds": ms[name],
+                        "steps_per_s": 1000 / float(np.median(ms[name])),
+                        "curve_ms_per_step": 1000 * res.seconds / steps, "wall_s": time.perf_counter() - t0,
+                        "val_mse": [{"step": h["step"], "val_mse": h.get("val_mse")} for h in res.history],
+                    }
+                    base = base or row
+                    row["speedup_vs_first"] = row["steps_per_s"] / base["steps_per_s"]
+                    row["val_mse_ratio_vs_first"] = [
+                        (a["val_mse"] / b["val_mse"]) if a["val_mse"] and b["val_mse"] else None
+                        for a, b in zip(row["val_mse"], base["val_mse"])]
+                    results.append(row)
+    return {"threads": torch.get_num_threads(), "data": data or "synthetic", "candidates": list(candidates),
+            "rounds": rounds, "round_steps": round_steps, "runs": results}

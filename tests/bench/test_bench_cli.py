@@ -65,13 +65,21 @@ def test_backends_candidates_are_the_designs_not_kept(tmp_path):
         assert row["openvino-fp32"]["max_abs_diff"] < 1e-4
 
 
-def test_train_speed_runs_the_training_loop(tmp_path):
+def test_train_speed_compares_the_candidates_side_by_side(tmp_path, capsys):
     out = tmp_path / "train.json"
-    assert cli.main(["train", "--presets", "tiny", "--points", "32", "--batch-size", "8", "--steps", "3",
-                     "--methods", "flowpolicy,ddim", "--json", str(out)]) == 0
+    assert cli.main(["train", "--presets", "tiny", "--points", "32", "--batch-size", "8", "--steps", "4",
+                     "--eval-every", "2", "--methods", "flowpolicy,ddim", "--candidates", "reference,fast,fast-bf16",
+                     "--rounds", "2", "--round-steps", "2",
+                     "--json", str(out)]) == 0
     runs = json.loads(out.read_text())["runs"]
-    assert [(r["preset"], r["method"]) for r in runs] == [("tiny", "flowpolicy"), ("tiny", "ddim")]
-    assert all(r["steps_per_s"] > 0 for r in runs)
+    assert [(r["method"], r["candidate"]) for r in runs] == [
+        (m, c) for m in ("flowpolicy", "ddim") for c in ("reference", "fast", "fast-bf16")]
+    assert all(r["steps_per_s"] > 0 and [p["step"] for p in r["val_mse"]] == [2, 4] for r in runs)
+    assert all(r["val_mse"][-1]["val_mse"] > 0 and len(r["val_mse_ratio_vs_first"]) == 2 for r in runs)
+    assert runs[0]["speedup_vs_first"] == 1.0 and all(len(r["ms_per_step_rounds"]) == 2 for r in runs)
+    assert cli.main(["train", "--presets", "tiny", "--candidates", "fast,turbo"]) == 2
+    assert "unknown training candidate(s) turbo" in capsys.readouterr().err
+    assert cli.main(["train", "--presets", "tiny", "--data", str(tmp_path / "missing.zarr")]) == 2
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on machines without a GPU")
