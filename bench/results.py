@@ -5,6 +5,7 @@
     fp-bench results --runs door-open/flowpolicy/s0 --runs door-open/ddim/s0
     fp-bench results --report-only        # only rebuild the tables from docs/results/*.json
     fp-bench results --next               # the next matrix instead (NEXT in bench/results_matrix.py)
+    fp-bench results --test               # the test set (TEST in bench/results_matrix.py): the test-set table
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
 resumes after an interruption, on another day or another machine):
@@ -28,7 +29,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from . import results_matrix
-from .results_report import build
+from .results_report import build, build_test
 from .results_stages import (EXPERT, Commands, Matrix, ResultsError, Run, Settings, ensure_evaluated, ensure_expert,
                              eval_argv, parse_run, read_header, read_json, record_run, sha256, shell, success,
                              write_json)
@@ -67,6 +68,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
     p.add_argument("--no-train-after", metavar="HH:MM", type=hhmm, help="start no training stage after this UTC time")
     p.add_argument("--next", action="store_true", help="the next matrix instead (NEXT in bench/results_matrix.py): "
                    "its own folders, settings and report")
+    p.add_argument("--test", action="store_true", help="the test set instead (TEST in bench/results_matrix.py): "
+                   "test tasks, never tuned on; its own folders and settings, the report's test-set table")
     p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
     p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
     p.add_argument("--report", help=f"report whose tables to rebuild (default {REPORT})")
@@ -93,6 +96,11 @@ def shipped(args, data) -> dict:
 def matrix(args, data=results_matrix) -> Matrix:
     """The matrix the arguments name: the declared one (with their folders and settings) or the next one."""
     runs, defaults = tuple(parse_run(r, data) for r in data.RUNS), Settings(**data.SETTINGS)
+    if args.next and args.test:
+        raise ValueError("--next and --test name different matrices; give one")
+    if args.test:
+        return _own_matrix(args, data.TEST, defaults, tuple(parse_run(r, data) for r in data.TEST["runs"]),
+                           f"{PROG} --test", "--test")
     if not args.next:
         given = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
         return Matrix(runs, replace(defaults, **given), Path(args.work or WORK), Path(args.docs or DOCS),
@@ -100,14 +108,19 @@ def matrix(args, data=results_matrix) -> Matrix:
     if data.NEXT is None:
         raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
                          "the declared matrix runs without --next")
+    return _own_matrix(args, data.NEXT, defaults, runs, f"{PROG} --next", "--next")
+
+
+def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str, flag: str) -> Matrix:
+    """A matrix declared with its own folders and settings (NEXT or TEST); the folder and setting flags would
+    mix its files with another's, so they are refused."""
     given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *FLAGS)
              if getattr(args, k) is not None]
     if given:
-        raise ValueError("--next runs the next matrix with its own folders and settings (NEXT in "
-                         f"bench/results_matrix.py); drop {' '.join(given)}")
-    n = data.NEXT
-    return Matrix(runs, replace(defaults, **n["settings"]), Path(n["work"]), Path(DOCS) / n["folder"],
-                  Path(n["report"]), {}, f"{PROG} --next")
+        raise ValueError(f"{flag} runs its matrix with its own folders and settings (bench/results_matrix.py); "
+                         f"drop {' '.join(given)}")
+    return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
+                  Path(decl.get("report", REPORT)), {}, command)
 
 
 def project_commands() -> Commands:
@@ -221,6 +234,10 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
     try:
         m = matrix(args, data)
         runs = list(dict.fromkeys(parse_run(r, data) for r in args.runs)) if args.runs else list(m.runs)
+        strays = [r.label for r in runs if (r.task in data.TEST_TASKS) != args.test]
+        if strays:
+            raise ValueError(f"{strays[0]}: " + ("a development task; the test set (--test) runs test tasks only"
+                                                 if args.test else "a test task: it runs with --test only"))
         if args.list:
             for r in runs:
                 log(f"{r.label:36s} {status(r, m)}")
@@ -228,7 +245,10 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
         if not args.report_only:
             run_all(m, runs, commands or project_commands(), log, args.no_train_after)
         # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
-        build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
+        if args.test:
+            build_test(m.report, m.docs, list(m.runs), m.command, data)
+        else:
+            build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
         log(f"report: {m.report}")
         return 0
     except KeyboardInterrupt:

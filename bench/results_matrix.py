@@ -19,6 +19,10 @@ TEST_TASKS = {
     "shelf-place": "very hard", "stick-pull": "very hard",
 }
 
+# The paper's Table 2 per Metaworld group: (FlowPolicy, DP3), success %, mean of the top 5 in-training
+# evaluations (a more optimistic protocol than the fixed final checkpoint), and the group's task count there.
+PAPER_GROUPS = {"easy": (90.2, 87.3, 21), "medium": (47.5, 44.5, 4), "hard": (37.2, 32.7, 4), "very hard": (36.6, 39.4, 5)}
+
 # What every run shares: the same data, network, budget and evaluation episodes (the field names of
 # results.Settings and of the "settings" of each result JSON).
 SETTINGS = {
@@ -57,3 +61,16 @@ SHIPPED = {"door-open/flowpolicy/s1": "checkpoints/door-open.pt"}
 #   {"folder": "steps4000", "work": "runs/results-4000", "report": "runs/results-4000/RESULTS.md",
 #    "settings": {"steps": 4000, "eval_every": 500}}
 NEXT = None
+
+
+# The test set's runs: every test task, both methods, training seed 0, the development recipe with the
+# settings below over SETTINGS (chosen on development tasks only: docs/RESULTS.md, "The declared split").
+# Its own folders; `fp-bench results --test` runs it and fills the report's test-set table.
+TEST = {
+    "work": "runs/results-test", "folder": "test",
+    "settings": {"steps": 4000, "eval_every": 500, "precision": "bf16"},
+    # one task of each group first, so that a partial table already spans the groups
+    "runs": tuple(f"{task}/{method}/s0" for task in (
+        "coffee-button", "basketball", "pick-place", "shelf-place", "dial-turn", "peg-insert-side", "push",
+        "stick-pull", "window-open", "sweep-into") for method in ("flowpolicy", "ddim")),
+}

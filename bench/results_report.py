@@ -200,7 +200,8 @@ def commands(runs: dict, experts: dict) -> list[str]:
 
 TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-figure": "The paper's protocol figure",
           "probes": "Probes on validation layouts", "runs": "Every run", "pending": "Pending runs",
-          "commands": "Reproduce", "low-precision": "Low precision"}
+          "commands": "Reproduce", "low-precision": "Low precision", "test-set": "The test set",
+          "test-pending": "Pending test runs"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -215,6 +216,70 @@ def fill(text: str, name: str, lines: list[str], where: Path) -> str:
     return text[:i] + block + text[j + len(end):]
 
 
+def test_table(runs: dict, experts: dict, groups: dict[str, str], paper: dict[str, tuple]) -> list[str]:
+    """The test set by difficulty group: per task each method's fixed-checkpoint success with its 95% Wilson
+    interval (over every evaluation episode), the top-5 protocol figure, training minutes; then per group the
+    means beside the paper's, and the test-set means."""
+    import numpy as np
+
+    def cell(rec):
+        lo, hi = wilson(rec["successes"], rec["episodes"])
+        return f"{100 * rec['success_mean']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+    out = ["| group | task | FlowPolicy % [95% CI] | DDIM % [95% CI] | FlowPolicy / DDIM top-5 (optimistic) | "
+           "scripted expert | training min (FlowPolicy / DDIM) |", "|---|---|---|---|---|---|---|"]
+    means: dict[str, dict[str, list[float]]] = {}
+    for group in paper:
+        for task in [t for t, g in groups.items() if g == group]:
+            recs = {m: next(iter(_of(runs, task, m)), None) for m in ("flowpolicy", "ddim")}
+            for m, rec in recs.items():
+                if rec is not None:
+                    means.setdefault(group, {}).setdefault(m, []).append(rec["success_mean"])
+            top5 = " / ".join("-" if r is None or r.get("protocol_top5") is None else f"{100 * r['protocol_top5']:.1f}"
+                              for r in recs.values())
+            mins = " / ".join("-" if r is None else f"{r['train_seconds'] / 60:.1f}" for r in recs.values())
+            exp = f"{100 * experts[task]['success_mean']:.1f}" if task in experts else "pending"
+            out.append(f"| {group} | {task} | " + " | ".join("pending" if r is None else cell(r) for r in recs.values())
+                       + f" | {top5} | {exp} | {mins} |")
+    out += ["", "| group | tasks finished (FlowPolicy / DDIM) | FlowPolicy mean % | DDIM mean % | "
+            "paper FlowPolicy / DP3 (top-5 protocol) |", "|---|---|---|---|---|"]
+    every: dict[str, list[float]] = {}
+    for group, (fp, dp3, n_paper) in paper.items():
+        n = sum(g == group for g in groups.values())
+        got = means.get(group, {})
+        cells = [f"{100 * np.mean(got[m]):.1f}" if got.get(m) else "pending" for m in ("flowpolicy", "ddim")]
+        done = " / ".join(f"{len(got.get(m, []))} of {n}" for m in ("flowpolicy", "ddim"))
+        out.append(f"| {group} | {done} | {cells[0]} | {cells[1]} | {fp} / {dp3} ({n_paper} tasks) |")
+        for m in ("flowpolicy", "ddim"):
+            every.setdefault(m, []).extend(got.get(m, []))
+    for m in ("flowpolicy", "ddim"):
+        if every.get(m):
+            out.append(f"\nTest-set mean of {NAMES[m]} over {len(every[m])} of {len(groups)} task(s): "
+                       f"**{100 * np.mean(every[m]):.1f}%**")
+    return out
+
+
+def build_test(report: Path, docs: Path, declared: list, command: str, data) -> Path:
+    """Rewrites the test-set tables of `report` from <docs>/*.json (the test matrix's records): the table by
+    group, and the test runs still pending with the `command` that runs them."""
+    runs, experts = load_results(docs) if docs.is_dir() else ({}, {})
+    pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
+    tables = {"test-set": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
+              "test-pending": pending or ["None: every test run has a result."]}
+    return _rewrite(report, tables)
+
+
+def _rewrite(report: Path, tables: dict[str, list[str]]) -> Path:
+    text = report.read_text() if report.exists() else "# Results\n"
+    for name, lines in tables.items():
+        text = fill(text, name, lines, report)
+    report.parent.mkdir(parents=True, exist_ok=True)
+    tmp = report.with_name(report.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, report)
+    return report
+
+
 def build(report: Path, docs: Path, declared: list, command: str = "fp-bench results") -> Path:
     """Rewrites the tables of `report` from <docs>/*.json, <docs>/probes/*.json and <docs>/precision/*.json (fp-eval
     --backend summaries, TASK__BACKEND.json); `declared`: the matrix's
@@ -226,11 +291,4 @@ def build(report: Path, docs: Path, declared: list, command: str = "fp-bench res
               "probes": probe_table(load_probes(docs / "probes")), "runs": runs_table(runs, experts, tasks),
               "pending": pending or ["None: every declared run has a result."],
               "commands": commands(runs, experts), "low-precision": precision_table(load_precision(docs / "precision"))}
-    text = report.read_text() if report.exists() else "# Results\n"
-    for name, lines in tables.items():
-        text = fill(text, name, lines, report)
-    report.parent.mkdir(parents=True, exist_ok=True)
-    tmp = report.with_name(report.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, report)
-    return report
+    return _rewrite(report, tables)

@@ -268,7 +268,9 @@ def test_committed_records_were_made_with_the_declared_settings():
     declared = {parse_run(r) for r in results_matrix.RUNS}
     assert declared == {(x["task"], x["method"], x["train_seed"]) for x in recs}
     for rec in recs:
-        assert rec["settings"] == Settings(**results_matrix.SETTINGS).to_dict(), (rec["task"], rec["method"])
+        # records written before the precision setting existed were trained in fp32
+        assert {"precision": "fp32", **rec["settings"]} == Settings(**results_matrix.SETTINGS).to_dict(), \
+            (rec["task"], rec["method"])
     assert {parse_run(r) for r in results_matrix.SHIPPED} <= declared and len(declared) == len(results_matrix.RUNS)
 
 
@@ -297,6 +299,45 @@ def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
     assert results.main(["--next", "--list"], data=_data()) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no next matrix is declared" in err[0]
+
+
+def test_the_declared_test_set_spans_every_group_with_both_methods():
+    groups = set(results_matrix.TEST_TASKS.values())
+    assert groups == set(results_matrix.PAPER_GROUPS) and not set(results_matrix.TEST_TASKS) & set(results_matrix.DEV_TASKS)
+    assert all(sum(g == group for g in results_matrix.TEST_TASKS.values()) >= 2 for group in groups)
+    runs = [parse_run(r) for r in results_matrix.TEST["runs"]]
+    assert sorted(runs) == sorted(Run(t, m, 0) for t in results_matrix.TEST_TASKS for m in results_matrix.METHODS)
+
+
+def test_the_test_set_runs_in_its_own_folders_and_fills_its_table_by_group(tmp_path, capsys):
+    tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "demos": 2, "episodes": 1,
+            "eval_seeds": (0, 1), "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0,
+            "precision": "bf16"}
+    report = tmp_path / "R.md"
+    report.write_text("# Results\n\nProse.\n")
+    data = _data()
+    data.TEST = {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d"), "report": str(report),
+                 "settings": tiny, "runs": ("coffee-button/flowpolicy/s0", "push/ddim/s0")}
+    fakes = Fakes()
+    assert results.main(["--test", "--runs", "coffee-button/flowpolicy/s0"], commands=fakes, data=data) == 0
+    rec = json.loads((tmp_path / "d" / "coffee-button__flowpolicy__s0.json").read_text())
+    assert rec["settings"]["precision"] == "bf16" and "--precision bf16" in rec["commands"]["train"]
+    text = report.read_text()
+    assert "Prose." in text and "## The test set" in text
+    # seed 0's episode succeeds, seed 1's fails: 1 of 2, with its Wilson interval
+    assert "| easy | coffee-button | 50.0 [9, 91] | pending |" in text
+    assert "| easy | 1 of 3 / 0 of 3 | 50.0 | pending | 90.2 / 87.3 (21 tasks) |" in text
+    assert "| very hard | 0 of 2 / 0 of 2 | pending | pending | 36.6 / 39.4 (5 tasks) |" in text
+    assert "`push/ddim/s0`: `fp-bench results --test --runs push/ddim/s0`" in text
+    assert not (tmp_path / "d" / "door-open__flowpolicy__s0.json").exists()
+    capsys.readouterr()
+    for argv, says in ((["--runs", "coffee-button/flowpolicy/s0", "--list"], "a test task: it runs with --test only"),
+                       (["--test", "--runs", "door-open/flowpolicy/s0", "--list"], "a development task"),
+                       (["--test", "--steps", "3", "--list"], "drop --steps"),
+                       (["--test", "--next", "--list"], "give one")):
+        assert results.main(argv, data=data) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (argv, err)
 
 
 def _eval_summary(task: str, backend: str, successes: list[bool], precision: str | None = None) -> dict:
