@@ -142,7 +142,8 @@ def test_the_report_fills_its_tables_and_keeps_the_prose(pipeline):
     assert "| door-open | FlowPolicy (one-step) | 0 | 1 | 50.0 +- 50.0 (1/2) | 100 / 0 | 1.5 |" in text
     for r in results_matrix.RUNS[1:]:
         assert f"- `{parse_run(r).label}`: `fp-bench results --runs {parse_run(r).label}`" in text
-    assert text.count("<!-- fp-bench results: ") == len(results_report.TITLES)
+    # every table but the test set's (`--test` fills those)
+    assert text.count("<!-- fp-bench results: ") == len([t for t in results_report.TITLES if not t.startswith("test-")])
 
 
 def test_a_rerun_redoes_nothing_that_is_done(pipeline):
