@@ -39,10 +39,10 @@ class PointEncoder(nn.Module):
     def _pooled_for_training(self, points: torch.Tensor) -> torch.Tensor:
         """The max-pooled features (B, C) of points (B, N, 3), with autograd through the arg-max points only.
 
-        The MLP is per point, so only the points that are some channel's maximum receive any gradient (a small
-        part of the cloud: docs/training.md). The whole cloud runs forward without autograd to find them; only those
-        points (unique per cloud) run again with autograd, and each channel takes its value from its own
-        arg-max point. Values and gradients are those of max-pooling the whole cloud, ties aside as with any
+        The MLP is per point, so only the points that are some channel's maximum receive any gradient (a
+        small part of the cloud: docs/training.md). The whole cloud runs forward without autograd to find
+        them; only those points (unique per cloud) run again with autograd, and each channel takes its value
+        from its own arg-max point. Values and gradients are those of max-pooling the whole cloud, ties aside as with any
         max; the backward touches only those points' activations.
         """
         b, n = points.shape[:2]
@@ -53,7 +53,6 @@ class PointEncoder(nn.Module):
             key = arg + n * torch.arange(b, device=points.device).unsqueeze(1)    # (B, C) row of (B*N, 3)
             rows, where = torch.unique(key, return_inverse=True)                  # (M,), (B, C) into rows
         return self.mlp(points.reshape(b * n, -1)[rows]).gather(0, where)          # (M, C) -> (B, C)
-
 
     def _arg_max_points(self, points: torch.Tensor) -> torch.Tensor:
         """points (b, N, 3) -> (b, C): the index of each channel's maximum point, without autograd."""
