@@ -179,7 +179,7 @@ def test_a_checkpoint_from_other_settings_is_refused_in_one_line(pipeline, tmp_p
     src = pipeline / "work" / "door-open" / "flowpolicy-s0.pt"
     (tmp_path / "work" / "door-open" / "flowpolicy-s0.pt").write_bytes(src.read_bytes())
     for flags, says in ((["--lr", "3e-4"], "lr 0.001 != 0.0003"), (["--delta-t", "0.1"], "delta_t 0.25 != 0.1"),
-                        (["--batch-size", "4"], "batch_size 8 != 4")):
+                        (["--batch-size", "4"], "batch_size 8 != 4"), (["--precision", "bf16"], "precision fp32 != bf16")):
         assert results.main(_args(tmp_path, "--runs", RUN, *flags), commands=Fakes()) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "trained with other settings" in err[0] and says in err[0]
