@@ -123,12 +123,17 @@ def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str,
                   Path(decl.get("report", REPORT)), {}, command)
 
 
+# The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
+# stages run in this process what a user pasting the recorded command would run.
+PROGRAMS = {"fp-collect": "sim_worker.collect_cli", "fp-train": "cli.train", "fp-eval": "sim_worker.eval_cli",
+            EXPERT: "sim_worker.expert_check"}
+
+
 def project_commands() -> Commands:
     """The project CLIs the stages run, by the program name their recorded command lines start with."""
     def main_of(module: str):
         return lambda argv: importlib.import_module(f"flowpolicy.{module}").main(argv)
-    return {"fp-collect": main_of("sim_worker.collect_cli"), "fp-train": main_of("policy.train_cli"),
-            "fp-eval": main_of("sim_worker.eval_cli"), EXPERT: main_of("sim_worker.expert_check")}
+    return {prog: main_of(module) for prog, module in PROGRAMS.items()}
 
 
 @contextmanager

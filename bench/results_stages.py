@@ -200,7 +200,7 @@ def flow_settings(cfg: dict) -> dict:
 
 def differences(header: dict, train: list[str]) -> str:
     """What a checkpoint was trained with that the fp-train argv `train` would not, e.g. "lr 0.001 != 0.0003"."""
-    from flowpolicy.policy.train_cli import build_parser
+    from flowpolicy.cli.train import build_parser      # fp-train's own parser (with the rollout options)
     a, prov, tc = build_parser().parse_args(train), header["provenance"], header["provenance"]["train"]
     had = {"method": header.get("method"), "preset": header["config"].get("preset"), "steps": prov.get("steps"),
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed"),

@@ -302,6 +302,20 @@ def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
     assert len(err) == 1 and "no next matrix is declared" in err[0]
 
 
+def test_the_stages_run_the_installed_programs():
+    import tomllib
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    for prog, module in results.PROGRAMS.items():
+        if prog.startswith("fp-"):
+            assert scripts[prog] == f"flowpolicy.{module}:main", prog
+    # the matrix's training command, with its in-training rollouts, is one fp-train accepts
+    from flowpolicy.cli.train import build_parser
+    s = Settings(**results_matrix.SETTINGS)
+    assert s.rollout_episodes > 0
+    args = build_parser().parse_args(results_stages.train_argv(Run("hammer", "flowpolicy"), s, Path("d.zarr"), Path("c.pt")))
+    assert args.rollout_episodes == s.rollout_episodes
+
+
 def test_the_declared_test_set_spans_every_group_with_both_methods():
     groups = set(results_matrix.TEST_TASKS.values())
     assert groups == set(results_matrix.PAPER_GROUPS) and not set(results_matrix.TEST_TASKS) & set(results_matrix.DEV_TASKS)
