@@ -264,6 +264,17 @@ def test_the_committed_tables_are_what_the_committed_jsons_give(tmp_path):
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
 
 
+def test_the_committed_test_set_tables_are_what_its_jsons_give(tmp_path):
+    report = tmp_path / "RESULTS.md"
+    report.write_text((REPO / "docs" / "RESULTS.md").read_text())
+    m = results.matrix(results.build_parser().parse_args(["--test"]))
+    results_report.build_test(report, REPO / "docs" / "results" / "test", list(m.runs), m.command, results_matrix)
+    assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
+    for path in (REPO / "docs" / "results" / "test").glob("*__s*.json"):
+        rec = json.loads(path.read_text())
+        assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
+
+
 def test_committed_records_were_made_with_the_declared_settings():
     recs = [json.loads(p.read_text()) for p in sorted((REPO / "docs" / "results").glob("*__s*.json"))]
     declared = {parse_run(r) for r in results_matrix.RUNS}
