@@ -55,8 +55,9 @@ def _check(s) -> None:
     if bad or not s.lr > 0 or not s.eval_seeds:
         raise ValueError("bad settings: " + ", ".join(f"{k} {getattr(s, k)}" for k in bad or ("lr", "eval_seeds")))
     ConsistencyConfig(delta_t=s.delta_t)     # the policy's own check of its range
-    if s.precision not in ("fp32", "bf16"):
-        raise ValueError(f"bad settings: precision {s.precision!r} (fp32 or bf16)")
+    from flowpolicy.policy.train import FP_TRAIN_PRECISIONS
+    if s.precision not in FP_TRAIN_PRECISIONS:
+        raise ValueError(f"bad settings: precision {s.precision!r} ({' or '.join(FP_TRAIN_PRECISIONS)})")
 
 
 # What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.

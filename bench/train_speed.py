@@ -5,7 +5,7 @@ Runs the real training loop (`flowpolicy.policy.train.train`, with fp-train's he
 dataset: a generated one of the size of 10 Metaworld demos, or `--data` (then the held-out MSE is that of
 the real held-out demo). Each candidate trains `steps` steps once (its held-out MSE curve); the speed is the
 median of `rounds` short runs of `round_steps` steps, the candidates interleaved so that a machine whose speed
-drifts during the run moves them alike. Candidates (`KERNELS`, `TrainConfig.precision`):
+drifts during the run moves them alike. Candidates (`CANDIDATES`: `TrainConfig.kernels` and `.precision`):
   reference   autograd through every point of the cloud, stock convolutions and AdamW, fp32
   fast        the arg-max points' backward, live-tap convolutions, fused AdamW: the same gradients, fp32
   fast-bf16   fast, the arg-max points found in bfloat16 (fp-train --precision bf16)

@@ -26,7 +26,8 @@ from .policy import Policy
 from .windows import window_indices
 
 
-PRECISIONS = ("fp32", "bf16", "bf16-autocast")
+FP_TRAIN_PRECISIONS = ("fp32", "bf16")                   # fp-train --precision
+PRECISIONS = (*FP_TRAIN_PRECISIONS, "bf16-autocast")     # and the benchmark's rejected candidate
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from .allocator import retain_freed_memory
 from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
-from .train import PRECISIONS, TrainConfig, split_episodes, train
+from .train import FP_TRAIN_PRECISIONS, TrainConfig, split_episodes, train
 
 
 def resolve_device(name: str) -> str:
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", help="task name stored in the checkpoint (default: the dataset's)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch intra-op threads")
-    p.add_argument("--precision", default="fp32", choices=PRECISIONS[:2],
+    p.add_argument("--precision", default="fp32", choices=FP_TRAIN_PRECISIONS,
                    help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
                         "with AMX or AVX512-BF16 (values, gradients, weights and optimizer state stay fp32)")
     p.add_argument("--resume", action="store_true", help="continue from <out>.state if present")
