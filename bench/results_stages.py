@@ -10,6 +10,7 @@ import json
 import os
 import platform
 import shlex
+import shutil
 from dataclasses import asdict, dataclass, make_dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -214,6 +215,20 @@ def differences(header: dict, train: list[str]) -> str:
     return ", ".join(f"{k} {had[k]} != {want[k]}" for k in want if had[k] != want[k])
 
 
+def partial_path(data: Path) -> Path:
+    """Where a dataset is collected before it takes its name (zarr writes its metadata first)."""
+    return data.with_name(data.name + ".partial")
+
+
+def collect_into(data: Path, argv: list[str], commands: Commands, log) -> None:
+    """Runs fp-collect `argv` (writing partial_path(data)) and gives the finished dataset its name, so that
+    an interrupted collection never passes for a complete dataset; what one left behind is removed first."""
+    partial = partial_path(data)
+    shutil.rmtree(partial, ignore_errors=True)
+    run_stage("fp-collect", argv, partial, commands, log)
+    os.replace(partial, data)
+
+
 def ensure_trained(task: str, s: Settings, data: Path, ckpt: Path, train: list[str], commands: Commands, log,
                    hint: str = "move it away to retrain") -> dict:
     """Collects the demos if needed and trains (or resumes) `ckpt` with the fp-train argv `train` until it holds
@@ -223,7 +238,7 @@ def ensure_trained(task: str, s: Settings, data: Path, ckpt: Path, train: list[s
         raise ResultsError(f"{ckpt}: trained with other settings ({differs}); {hint}")
     if header is None or header["provenance"].get("steps_done") != header["provenance"].get("steps"):
         if not ((data / "meta").exists() or (data / "zarr.json").exists()):     # zarr format 2 or 3, complete
-            run_stage("fp-collect", collect_argv(task, s, data), data, commands, log)
+            collect_into(data, collect_argv(task, s, partial_path(data)), commands, log)
         run_stage("fp-train", train, ckpt, commands, log)
         header = read_header(ckpt)
     return header

@@ -407,3 +407,19 @@ def test_a_low_precision_run_on_other_episodes_is_refused(tmp_path):
     (folder / "hammer__int8.json").write_text(json.dumps(_eval_summary("hammer", "int8", [True] * 40)))
     with pytest.raises(results_stages.ResultsError, match="hammer: the int8 evaluation ran other episodes than fp32's"):
         results_report.precision_table(results_report.load_precision(folder))
+
+
+def test_an_interrupted_collection_never_passes_for_a_dataset(tmp_path):
+    data = tmp_path / "data" / "door-open.zarr"
+    argv = ["--task", "door-open", "--episodes", "3", "--out", str(results_stages.partial_path(data))]
+
+    def dies_half_way(argv):                     # zarr's metadata is on disk, the arrays are not
+        out = Path(_value(argv, "--out"))
+        (out / "meta").mkdir(parents=True)
+        return 1
+
+    with pytest.raises(results_stages.ResultsError, match="fp-collect exited with status 1"):
+        results_stages.collect_into(data, argv, {"fp-collect": dies_half_way}, lambda line: None)
+    assert not data.exists()
+    results_stages.collect_into(data, argv, {"fp-collect": Fakes.collect}, lambda line: None)
+    assert (data / "data").is_dir() and not results_stages.partial_path(data).exists()  # the leftover was replaced
