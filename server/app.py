@@ -31,7 +31,7 @@ from grpc_reflection.v1alpha import reflection
 from flowpolicy.server.auth import BearerTokenInterceptor
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
 from flowpolicy.server.engine import BatchingOptions, Engine
-from flowpolicy.server.metrics import ServerMetrics
+from flowpolicy.server.metrics import LOOP_LAG_INTERVAL_S, ServerMetrics
 from flowpolicy.server.models import ServedModel
 from flowpolicy.server.servicer import PolicyServicer, add_to_server, transport_limit
 from flowpolicy.v1 import policy_pb2 as pb
@@ -135,6 +135,16 @@ def is_loopback(host: str) -> bool:
         return False  # a name: it may resolve to any interface
 
 
+async def watch_loop_lag(observe, interval_s: float) -> None:
+    """Until cancelled: sleep `interval_s` on the running loop and observe(seconds it woke up late).
+    A saturated loop runs every timer late by about as much (deadline answers included)."""
+    loop = asyncio.get_running_loop()
+    while True:
+        due = loop.time() + interval_s
+        await asyncio.sleep(interval_s)
+        observe(max(0.0, loop.time() - due))
+
+
 class PolicyServer:
     def __init__(self, models: Mapping[str, ServedModel], options: ServeOptions = ServeOptions(), *,
                  loader=None, loaded_from_dir: Mapping[str, tuple] | None = None):
@@ -152,6 +162,7 @@ class PolicyServer:
         self._health: health.aio.HealthServicer | None = None
         self.servicer: PolicyServicer | None = None
         self.zenoh = None  # flowpolicy.server.zenoh_transport.ZenohTransport when serving zenoh
+        self._lag_probe: asyncio.Task | None = None
 
     async def start(self) -> None:
         opts = self.options
@@ -221,6 +232,7 @@ class PolicyServer:
             self.models_dir = ModelsDir(Path(opts.models_dir), self.engine, self.loader, metrics=self.metrics,
                                         poll_s=opts.models_poll_s)
             self.models_dir.watch(self.loaded_from_dir)
+        self._lag_probe = asyncio.create_task(watch_loop_lag(self.metrics.loop_lag.observe, LOOP_LAG_INTERVAL_S))
         for service in ("", SERVICE_NAME):
             await self._health.set(service, health_pb2.HealthCheckResponse.SERVING)
         log.info("serving %s on %s:%d", ", ".join(self.models), opts.host, self.port)
@@ -241,6 +253,9 @@ class PolicyServer:
             await self.zenoh.close(max(0.5, grace - (time.monotonic() - t0)))
             self.zenoh = None
         await self._server.stop(max(0.0, grace - (time.monotonic() - t0)))
+        if self._lag_probe is not None:
+            self._lag_probe.cancel()
+            self._lag_probe = None
         self.engine.stop()
         if self.recorder is not None:
             self.recorder.close()

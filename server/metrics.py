@@ -20,6 +20,7 @@ LATENCY_BUCKETS = (0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003, 0.005,
                    0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 NO_MODEL = "none"  # model label of requests refused before a served model was resolved
+LOOP_LAG_INTERVAL_S = 0.05  # the event-loop lag probe's period (server/app.py)
 
 
 class ServerMetrics:
@@ -58,6 +59,10 @@ class ServerMetrics:
         self.model_loads = Counter(
             "flowpolicy_model_loads_total", "Checkpoints loaded while serving (models directory, AdminService), "
             "by result: loaded or refused", ["model", "result"], registry=r)
+        self.loop_lag = Histogram(
+            "flowpolicy_event_loop_lag_seconds", "How late the event loop ran a timer due every "
+            f"{LOOP_LAG_INTERVAL_S * 1e3:.0f} ms: what a deadline or an answer waits while the loop is busy",
+            buckets=LATENCY_BUCKETS, registry=r)
         self._http = None
         self._http_thread: threading.Thread | None = None
         self._models: list[str] = []

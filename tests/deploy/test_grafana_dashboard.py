@@ -72,6 +72,7 @@ def test_operational_panels_present():
     assert any("flowpolicy_active_streams" in e for e in _exprs_of("Active streams by transport"))
     assert any("flowpolicy_queue_depth" in e for e in _exprs_of("Queue depth and capacity"))
     assert any("flowpolicy_model_info" in e for e in _exprs_of("Models served"))
+    assert any("flowpolicy_event_loop_lag_seconds_bucket" in e for e in _exprs_of("Event loop lag"))
 
 
 def test_every_flowpolicy_query_filters_by_the_model_variable():
@@ -83,7 +84,8 @@ def test_every_flowpolicy_query_filters_by_the_model_variable():
             e = t["expr"]
             for sel in re.findall(r"(flowpolicy_\w+)\{([^}]*)\}", e):
                 name, matchers = sel
-                if name not in ("flowpolicy_active_streams", "flowpolicy_requests_too_large_total"):  # transport only
+                if name not in ("flowpolicy_active_streams", "flowpolicy_requests_too_large_total",  # per transport
+                                "flowpolicy_event_loop_lag_seconds_bucket"):  # per server
                     assert 'model=~"$model"' in matchers, (p["title"], e)
             # No bare metric name: each one carries a selector (checked above).
             assert all(brace for brace in re.findall(r"flowpolicy_\w+(\{?)", e)), (p["title"], e)
