@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -64,6 +65,45 @@ def fp_serve(ckpt: Path, ready: Path, threads: int, *flags: str, metrics_port: i
            "--metrics-port", str(metrics_port), "--threads", str(threads), "--ready-file", str(ready),
            "--log-level", "WARNING", *flags]
     return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)}, timeout=timeout)
+
+
+def metric_totals(metrics_port: int, names: tuple[str, ...]) -> dict[str, float]:
+    """Each named series of fp-serve's /metrics summed over its labels (0.0 if absent)."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    vals = dict.fromkeys(names, 0.0)
+    for line in text.splitlines():
+        name = line.split("{", 1)[0].split(" ", 1)[0]
+        if name in vals:
+            vals[name] += float(line.rsplit(" ", 1)[1])
+    return vals
+
+
+def histogram_buckets(metrics_port: int, name: str) -> dict[float, float]:
+    """A histogram of fp-serve's /metrics: upper bound (seconds, inf for +Inf) -> cumulative count,
+    summed over its labels."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    out: dict[float, float] = {}
+    for line in text.splitlines():
+        if line.startswith(name + "_bucket{"):
+            le = line.split('le="', 1)[1].split('"', 1)[0]
+            bound = float("inf") if le == "+Inf" else float(le)
+            out[bound] = out.get(bound, 0.0) + float(line.rsplit(" ", 1)[1])
+    return out
+
+
+def bucket_quantile(before: dict[float, float], after: dict[float, float], q: float) -> float | None:
+    """The upper bound of the bucket that holds quantile `q` of what was observed between two scrapes
+    (None if nothing was); as histogram_quantile, but without interpolating inside the bucket."""
+    bounds = sorted(after)
+    counts = [after[b] - before.get(b, 0.0) for b in bounds]
+    if not counts or counts[-1] <= 0:
+        return None
+    for b, c in zip(bounds, counts):
+        if c >= q * counts[-1]:
+            return b
+    return bounds[-1]
 
 
 def pingpong_server(ready: Path, reply_bytes: int, *flags: str):

@@ -8,7 +8,8 @@ the streams send timeout_ms=`budget_ms`. Phases alternate over `rounds`. Per pha
 RESOURCE_EXHAUSTED and DEADLINE_EXCEEDED counts, OK latency (client send -> answer), how long after
 its budget a DEADLINE_EXCEEDED came (p99; after arrival, from the answer's timings.server_ms, and
 from the client's send), lost / duplicated / misordered answers, the server's mean
-batch size (from its /metrics). Over the run: the server's RSS growth after a warm-up, and health.
+batch size and how late its event loop ran a timer (p50 / p99, from its /metrics). Over the run: the
+server's RSS growth after a warm-up, and health.
 """
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ import asyncio
 import os
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import grpc
@@ -27,7 +27,7 @@ from flowpolicy.server.codec import encode_tensor
 from flowpolicy.v1 import policy_pb2 as pb
 from flowpolicy.v1 import policy_pb2_grpc as pb_grpc
 
-from .harness import fp_serve, random_model
+from .harness import bucket_quantile, fp_serve, histogram_buckets, metric_totals, random_model
 
 DEADLINE = grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
 EXHAUSTED = grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
@@ -43,14 +43,8 @@ def rss_mb(pid: int) -> float:
 
 def batch_totals(metrics_port: int) -> tuple[float, float]:
     """(sum, count) of the server's flowpolicy_batch_size histogram."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
-        text = r.read().decode()
-    vals = {}
-    for line in text.splitlines():
-        for key in ("flowpolicy_batch_size_sum", "flowpolicy_batch_size_count"):
-            if line.startswith(key + "{"):
-                vals[key] = vals.get(key, 0.0) + float(line.rsplit(" ", 1)[1])
-    return vals.get("flowpolicy_batch_size_sum", 0.0), vals.get("flowpolicy_batch_size_count", 0.0)
+    v = metric_totals(metrics_port, ("flowpolicy_batch_size_sum", "flowpolicy_batch_size_count"))
+    return v["flowpolicy_batch_size_sum"], v["flowpolicy_batch_size_count"]
 
 
 class Tally:
@@ -134,7 +128,10 @@ async def phase(addr: str, channels: int, streams: int, in_flight: int, duration
             await c.close()
 
 
-def _summary(t: Tally, seconds: float, batches: tuple[float, float]) -> dict:
+LAG = "flowpolicy_event_loop_lag_seconds"
+
+
+def _summary(t: Tally, seconds: float, batches: tuple[float, float], lag: tuple[dict, dict]) -> dict:
     ok = np.asarray(t.ok_ms)
     over = np.asarray(t.over_budget_ms)
     over_c = np.asarray(t.over_budget_client_ms)
@@ -148,7 +145,13 @@ def _summary(t: Tally, seconds: float, batches: tuple[float, float]) -> dict:
         "deadline_answer_p99_ms_over_budget_client": float(np.percentile(over_c, 99)) if over_c.size else None,
         "lost": t.lost, "duplicated": t.duplicated, "misordered": t.misordered, "stream_errors": t.stream_errors,
         "mean_batch": batches[0] / batches[1] if batches[1] else None, "seconds": seconds,
+        # how late the server's event loop ran its 50 ms probe timer (bucket upper bounds): a timer's wait
+        "loop_lag_p50_ms": _ms(bucket_quantile(*lag, 0.5)), "loop_lag_p99_ms": _ms(bucket_quantile(*lag, 0.99)),
     }
+
+
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None else seconds * 1e3
 
 
 def _merge(rows: list[dict]) -> dict:
@@ -184,10 +187,10 @@ def run(preset: str = "tiny", n_points: int = 64, threads: int = 1, streams: int
             rows: dict[str, list[dict]] = {name: [] for name in plans}
             for _ in range(rounds):
                 for name, budgets in plans.items():
-                    b0 = batch_totals(mport)
+                    b0, lag0 = batch_totals(mport), histogram_buckets(mport, LAG)
                     tally, secs = asyncio.run(phase(addr, channels, streams, in_flight, duration_s / rounds, obs, budgets))
-                    b1 = batch_totals(mport)
-                    rows[name].append(_summary(tally, secs, (b1[0] - b0[0], b1[1] - b0[1])))
+                    b1, lag1 = batch_totals(mport), histogram_buckets(mport, LAG)
+                    rows[name].append(_summary(tally, secs, (b1[0] - b0[0], b1[1] - b0[1]), (lag0, lag1)))
             rss1 = rss_mb(pid)
             with grpc.insecure_channel(addr) as ch:
                 health = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=10)

@@ -6,12 +6,20 @@ loopback isolates what the policy server adds (codec, history, batcher, thread h
 
     python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/pp.json
     python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/zpp.json --zenoh-listen tcp/127.0.0.1:7448
+    python -m flowpolicy.bench.pingpong --reply-bytes 200 --ready-file /tmp/tpp.json --think-ms 4
+
+With `--think-ms`, each message is handed to a worker thread that computes for that long (with the
+GIL released, as torch's kernels do) and hands the reply back to the event loop with
+`call_soon_threadsafe`: the floor of any server that computes on a thread of its own, i.e. the
+transport plus the thread and process wake-ups around a pass of that length, without fp-serve's code.
+With `--think-inline` as well, the pass runs on the event loop itself (no thread hand-off).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import hashlib
 import json
 import os
 import queue
@@ -51,11 +59,44 @@ def _ready(ready_file: str | None, info: dict) -> None:
 
 
 # ---- gRPC ------------------------------------------------------------------------------------------
-async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None) -> None:
+_WORK = b"\x00" * 65536  # hashlib releases the GIL while it hashes buffers of this size
+
+
+def compute_for(seconds: float) -> None:
+    """Keep this thread's core busy for `seconds`, mostly without the GIL (like a forward pass)."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        hashlib.sha256(_WORK)
+
+
+def _thinker(loop: asyncio.AbstractEventLoop, think_s: float) -> queue.SimpleQueue:
+    """A worker thread: each future put on the returned queue is resolved, on `loop`, after
+    compute_for(think_s)."""
+    work: queue.SimpleQueue = queue.SimpleQueue()
+
+    def run() -> None:
+        while True:
+            fut = work.get()
+            compute_for(think_s)
+            loop.call_soon_threadsafe(fut.set_result, None)
+    threading.Thread(target=run, name="think", daemon=True).start()
+    return work
+
+
+async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None, think_ms: float = 0.0,
+                think_inline: bool = False) -> None:
     reply = b"\x01" * reply_bytes
+    loop = asyncio.get_running_loop()
+    work = _thinker(loop, think_ms / 1000) if think_ms > 0 and not think_inline else None
 
     async def exchange(request_iterator, context):
         async for _ in request_iterator:
+            if think_inline:
+                compute_for(think_ms / 1000)
+            elif work is not None:
+                fut = loop.create_future()
+                work.put(fut)
+                await fut
             yield reply
 
     server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
@@ -66,7 +107,6 @@ async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None) 
     await server.start()
     _ready(ready_file, {"port": bound})
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     await stop.wait()
@@ -145,11 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reply-bytes", type=int, required=True)
     p.add_argument("--ready-file")
     p.add_argument("--zenoh-listen", metavar="ENDPOINT", help="serve a zenoh queryable here instead of gRPC")
+    p.add_argument("--think-ms", type=float, default=0.0,
+                   help="gRPC: compute this long on a worker thread before each reply (default 0: answer at once)")
+    p.add_argument("--think-inline", action="store_true", help="compute --think-ms on the event loop, not a thread")
     args = p.parse_args(argv)
+    if args.think_ms < 0:
+        p.error(f"--think-ms must be >= 0, got {args.think_ms}")
     if args.zenoh_listen:
         serve_zenoh(args.zenoh_listen, args.reply_bytes, args.ready_file)
     else:
-        asyncio.run(serve(args.host, args.port, args.reply_bytes, args.ready_file))
+        asyncio.run(serve(args.host, args.port, args.reply_bytes, args.ready_file, args.think_ms, args.think_inline))
     return 0
 
 

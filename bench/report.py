@@ -51,6 +51,8 @@ def render(r: dict, command: str) -> str:
         f"| same call in-process (p50) | {_f(s['inproc_p50_ms'], 2)} ms |",
         f"| bare gRPC ping-pong, same payload (p50) | {_f(s['floor_p50_ms'], 3)} ms |",
         f"| serving overhead / transport floor | {_f(s['overhead_ratio'], 2)} |",
+        *([f"| ping-pong with a {_f(s['think_ms'], 2)} ms pass on a worker thread (p50) | "
+           f"{_f(s['floor_think_p50_ms'], 2)} ms |"] if "floor_think_p50_ms" in s else []),
         *([f"| where the gRPC call's time goes (p50 ms) | " + ", ".join(
             f"{k.replace('_', ' ')} {v:.3f}" for k, v in s["breakdown_p50_ms"].items()) + " |"]
           if "breakdown_p50_ms" in s else []),

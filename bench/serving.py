@@ -6,8 +6,11 @@ server in its own process (the client runs in this one).
 
 Batching off = --max-batch-size 1; on = --max-batch-size 32 --max-delay-ms 2. The servers get
 OMP_NUM_THREADS=--torch-threads and the in-process call torch.set_num_threads(--torch-threads),
-so all three latency figures use the same compute. `fp-bench serve` is `serve()`: this run without
-the throughput part, summarized.
+so all latency figures use the same compute. Two more floors separate the platform's cost from
+fp-serve's: the ping-pong server with a busy pass as long as the in-process call on a worker thread
+(`pingpong --think-ms`) and on its event loop (`--think-inline`), beside a third fp-serve with
+`--inline-max-ms 1000` (a lone request computed on the event loop). `fp-bench serve` is `serve()`:
+this run without the throughput part, summarized.
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from flowpolicy.client import AsyncPolicyClient, PolicyClient
 from flowpolicy.server.models import BACKENDS
 
 from . import pingpong
-from .harness import (fp_serve, pingpong_server, print_latency, random_model, random_observation, report,
-                      script_parser)
+from .harness import (fp_serve, metric_totals, pingpong_server, print_latency, random_model, random_observation,
+                      report, script_parser)
 from .timing import summarize, torch_threads
 
 
@@ -92,8 +95,14 @@ async def act_latency_aio(addr: str, obs, n: int) -> list[float]:
     return times
 
 
-async def throughput(addr: str, streams: int, duration_s: float, n_points: int, warm_s: float = 0.5) -> dict:
-    """`streams` closed-loop sessions for warm_s + duration_s; counts what completes in the window."""
+BUSY = ("flowpolicy_inference_seconds_sum", "flowpolicy_inference_seconds_count")
+
+
+async def throughput(addr: str, streams: int, duration_s: float, n_points: int, warm_s: float = 0.5,
+                     metrics_port: int | None = None) -> dict:
+    """`streams` closed-loop sessions for warm_s + duration_s; counts what completes in the window.
+    With the server's `metrics_port`, also how busy its batcher was over the whole run (share of the
+    wall time in forward passes) and its mean pass, from flowpolicy_inference_seconds."""
     rng = np.random.default_rng(2)
     obs = [random_observation(rng, n_points) for _ in range(64)]
     done: list[tuple[float, float, int]] = []  # (finish time, latency s, batch size)
@@ -111,11 +120,18 @@ async def throughput(addr: str, streams: int, duration_s: float, n_points: int, 
 
     async with AsyncPolicyClient(addr, timeout_s=60) as c:
         await c.list_models()
+        before = metric_totals(metrics_port, BUSY) if metrics_port else None
         t_start = time.perf_counter()
         await asyncio.gather(*(loop(c, k, t_start + warm_s + duration_s) for k in range(streams)))
+        wall = time.perf_counter() - t_start
+        after = metric_totals(metrics_port, BUSY) if metrics_port else None
     window = [d for d in done if t_start + warm_s <= d[0] <= t_start + warm_s + duration_s]
     out = {"streams": streams, "requests_per_s": len(window) / duration_s,
            "mean_batch_size": float(np.mean([d[2] for d in window])) if window else 0.0}
+    if before is not None:
+        busy_s, passes = (after[k] - before[k] for k in BUSY)
+        out["worker_busy"] = busy_s / wall
+        out["server_pass_ms"] = busy_s / passes * 1e3 if passes else 0.0
     out.update({k: v for k, v in summarize([d[1] for d in window]).items() if k != "mean_ms"})
     return out
 
@@ -131,37 +147,59 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         payload = req.SerializeToString()
         pp = stack.enter_context(pingpong_server(tmp / "pp.json", resp.ByteSize()))
         modes = {"batching_on": (32, 2.0), "batching_off": (1, 0.0)}
-        addrs = {}
+        addrs, mports = {}, {}
         for m, (batch, delay_ms) in modes.items():
             info = stack.enter_context(fp_serve(ckpt, tmp / f"{m}.json", threads, "--backend", backend,
-                                                "--max-batch-size", str(batch), "--max-delay-ms", str(delay_ms)))
+                                                "--max-batch-size", str(batch), "--max-delay-ms", str(delay_ms),
+                                                metrics_port=0))
             addrs[m] = f"127.0.0.1:{info['port']}"
+            mports[m] = info["metrics_port"]
+        # Latency only: batching on, and a lone request at an idle model computed on the event loop.
+        info = stack.enter_context(fp_serve(ckpt, tmp / "inline.json", threads, "--backend", backend,
+                                            "--inline-max-ms", "1000"))
+        inline_addr = f"127.0.0.1:{info['port']}"
         pp_addr = f"127.0.0.1:{pp['port']}"
         local = InProcess(ckpt, threads, backend)
+        # The floor with a pass as long as the model's on a thread of its own (pingpong --think-ms).
+        think_ms = float(np.median(local.round_trips(30))) * 1e3
+        tpp = stack.enter_context(pingpong_server(tmp / "tpp.json", resp.ByteSize(), "--think-ms", f"{think_ms:.4f}"))
+        tpp_addr = f"127.0.0.1:{tpp['port']}"
+        tpi = stack.enter_context(pingpong_server(tmp / "tpi.json", resp.ByteSize(), "--think-ms", f"{think_ms:.4f}",
+                                                  "--think-inline"))
+        tpi_addr = f"127.0.0.1:{tpi['port']}"
         client = stack.enter_context(PolicyClient(addrs["batching_on"], timeout_s=30))
         session = client.session()
         act_latency_sync(session, obs, 10)
         pingpong.sync_round_trips(pp_addr, payload, 20)
+        asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, 10))
+        asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, 10))
+        asyncio.run(act_latency_aio(inline_addr, obs, 10))
         per_round = max(1, n_latency // rounds)
         parts: dict[str, list[float]] = {}
         samples: dict[str, list[float]] = {k: [] for k in
-                                           ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio")}
+                                           ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio",
+                                            "pingpong_think_aio", "pingpong_think_inline_aio", "grpc_act_aio_inline")}
         for _ in range(rounds):
             samples["in_process"] += local.round_trips(per_round)
             samples["grpc_act_sync"] += act_latency_sync(session, obs, per_round, parts)
             samples["grpc_act_aio"] += asyncio.run(act_latency_aio(addrs["batching_on"], obs, per_round))
             samples["pingpong_sync"] += pingpong.sync_round_trips(pp_addr, payload, per_round)
             samples["pingpong_aio"] += asyncio.run(pingpong.aio_round_trips(pp_addr, payload, per_round))
+            samples["pingpong_think_aio"] += asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, per_round))
+            samples["pingpong_think_inline_aio"] += asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, per_round))
+            samples["grpc_act_aio_inline"] += asyncio.run(act_latency_aio(inline_addr, obs, per_round))
         session.close()
         tput: dict[str, dict[int, list[dict]]] = {m: {n: [] for n in streams} for m in modes}
         for _ in range(rounds):
             for n in streams:
                 for m in modes:
-                    tput[m][n].append(asyncio.run(throughput(addrs[m], n, duration_s / rounds, n_points, warm_s=0.3)))
+                    tput[m][n].append(asyncio.run(throughput(addrs[m], n, duration_s / rounds, n_points, warm_s=0.3,
+                                                             metrics_port=mports[m])))
         return {
             "preset": preset, "backend": backend, "n_points": n_points, "torch_threads": threads, "cpu_count": os.cpu_count(),
             "load_average": os.getloadavg(), "rounds": rounds,
             "request_bytes": req.ByteSize(), "response_bytes": resp.ByteSize(),
+            "think_ms": think_ms,
             "latency": {k: summarize(v) for k, v in samples.items()},
             # Where one gRPC Act call's time goes (medians, ms): the in-process call is ~compute plus the
             # history push; everything else is what serving adds.
@@ -192,7 +230,7 @@ def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests
     with torch_threads(threads):  # the in-process reference runs with the servers' thread count
         r = run(preset, n_points, threads, requests, 1.0, [], rounds)
     lat = r["latency"]
-    inproc, grpc, floor = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"]
+    inproc, grpc, floor, think = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"], lat["pingpong_think_aio"]
     return {
         "preset": preset, "n_points": n_points, "torch_threads": threads, "request_bytes": r["request_bytes"],
         "inproc_p50_ms": inproc["p50_ms"], "inproc_p99_ms": inproc["p99_ms"],
@@ -200,6 +238,13 @@ def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests
         "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],
         "floor_p50_ms": floor["p50_ms"], "floor_p99_ms": floor["p99_ms"],
         "overhead_ratio": (grpc["p50_ms"] - inproc["p50_ms"]) / floor["p50_ms"],
+        # The same transport with a pass of the model's length on a worker thread: what any threaded
+        # server pays; grpc minus this is what fp-serve's own code adds on top.
+        "think_ms": r["think_ms"], "floor_think_p50_ms": think["p50_ms"],
+        "served_minus_think_floor_p50_ms": grpc["p50_ms"] - think["p50_ms"],
+        # The same two with the pass on the event loop (pingpong --think-inline, fp-serve --inline-max-ms).
+        "floor_think_inline_p50_ms": lat["pingpong_think_inline_aio"]["p50_ms"],
+        "grpc_inline_p50_ms": lat["grpc_act_aio_inline"]["p50_ms"],
         "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
         "latency": lat, "load_average": r["load_average"],
     }

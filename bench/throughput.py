@@ -71,6 +71,10 @@ def run(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1
             "mean_batch_size": on["mean_batch_size"], "p50_ms_on": on.get("p50_ms"), "p99_ms_on": on.get("p99_ms"),
             "p50_ms_off": off.get("p50_ms"), "p99_ms_off": off.get("p99_ms"),
             "bare_batch": b, "bare_actions_per_s": bare[b],
+            # Where efficiency goes: the batcher's share of the wall time in passes, and its mean pass
+            # against the bare pass at the realised batch (slower when it shares the cores).
+            "worker_busy_on": on.get("worker_busy"), "server_pass_ms_on": on.get("server_pass_ms"),
+            "bare_pass_ms": b * executed / bare[b] * 1e3,
         })
     out = {"preset": preset, "n_points": n_points, "torch_threads": threads, "points": points,
            "load_average": r["load_average"], **b32}
