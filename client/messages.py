@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 
@@ -22,9 +23,11 @@ def encode(array, field: str, dims: int) -> pb.Tensor:
 
 
 def decode(t: pb.Tensor) -> np.ndarray:
-    """Tensor -> writable float32 array (checked against its shape)."""
-    shape = tuple(int(d) for d in t.shape)
-    if t.dtype != pb.DTYPE_FLOAT32 or len(t.data) != 4 * int(np.prod(shape, dtype=np.int64)):
+    """Tensor -> writable float32 array (checked against its shape). Once per answer: math.prod, not
+    np.prod (a few microseconds of numpy's reduction machinery for a handful of ints)."""
+    shape = tuple(t.shape)  # python ints already (repeated int64)
+    if (t.dtype != pb.DTYPE_FLOAT32 or min(shape, default=0) < 0
+            or len(t.data) != FLOAT32_LE.itemsize * math.prod(shape)):
         raise PolicyError("INTERNAL", f"malformed actions tensor from the server (shape {shape})")
     return np.frombuffer(t.data, dtype=FLOAT32_LE).reshape(shape).astype(np.float32)
 

@@ -201,6 +201,7 @@ def test_within_timeout_the_tries_share_one_deadline():
     pb.Tensor(shape=[3, 2], dtype=pb.DTYPE_FLOAT32, data=b"\0" * 20),       # 5 floats for 6
     pb.Tensor(shape=[3, 2], dtype=pb.DTYPE_UNSPECIFIED, data=b"\0" * 24),   # no dtype
     pb.Tensor(shape=[], dtype=pb.DTYPE_FLOAT32, data=b""),                  # a scalar without its bytes
+    pb.Tensor(shape=[-2, -2], dtype=pb.DTYPE_FLOAT32, data=b"\0" * 16),     # negative sizes whose product fits
 ])
 def test_a_malformed_actions_tensor_is_internal_and_not_retried(tensor):
     c = core()
