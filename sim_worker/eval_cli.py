@@ -30,8 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="0,1,2",
                    help="environment seeds, e.g. 0,1,2 or 0-4 (default 0,1,2: 60 episodes, the results table's)")
     p.add_argument("--json", help="write the summary here")
-    p.add_argument("--record", help="write a video (.mp4 or .gif) of the first episode(s)")
+    p.add_argument("--record", help="write a video (.mp4 or .gif) of the first episode(s), or a .png contact sheet of them")
     p.add_argument("--record-episodes", type=int, default=1, help="episodes to put in the video (default 1)")
+    p.add_argument("--record-failures", action="store_true",
+                   help="put only failed episodes in the video: the first --record-episodes of them")
     p.add_argument("--max-steps", type=int, help="steps per episode (default: the task family's)")
     p.add_argument("--full-episodes", action="store_true", help="run every episode to max steps (default: stop at success)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
@@ -76,6 +78,9 @@ def print_summary(s: dict, prefix: str = "") -> None:
     per_seed = ", ".join(f"seed {k}: {v:.2f}" for k, v in s["per_seed_success_rate"].items() if v is not None)
     print(f"{prefix}{s['task']}: success {s['success_rate']:.3f} over {s['n_episodes']} episodes ({per_seed}); "
           f"policy latency p50 {lat['p50']} ms, p90 {lat['p90']} ms, p99 {lat['p99']} ms; {s['steps_per_s']} steps/s")
+    if "recorded_episodes" in s:
+        eps = ", ".join(f"seed {e['seed']} episode {e['episode']}" for e in s["recorded_episodes"]) or "none (no failure)"
+        print(f"{prefix}recorded in {s['record'] or '(nothing written)'}: {eps}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         seeds = parse_seeds(args.seeds)
         if args.episodes < 1:
             return fail("fp-eval", "--episodes must be >= 1")
+        if args.record_failures and not args.record:
+            return fail("fp-eval", "--record-failures needs --record PATH (.mp4, .gif or .png)")
         policy = LocalPolicy(args.ckpt, device=args.device, noise_seed=args.noise_seed, backend=args.backend)
         task = resolve_task(args.task or policy.ckpt.task)
         s = policy.spec
@@ -110,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_episodes(task, policy, seeds=seeds, episodes=args.episodes, obs=cfg,
                                layouts=args.layouts, max_steps=args.max_steps,
                                stop_on_success=not args.full_episodes, record=args.record,
-                               record_episodes=args.record_episodes, progress=not args.no_progress)
+                               record_episodes=args.record_episodes, record_failures=args.record_failures,
+                               progress=not args.no_progress)
         print_summary(summary)
         write_json(args.json, summary)
         return 0

@@ -144,9 +144,11 @@ class EpisodeRunner:
 
 def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, obs: ObsConfig | None = None,
                  layouts: str = "eval", max_steps: int | None = None, stop_on_success: bool = True,
-                 record: str | None = None, record_episodes: int = 1, progress: bool = False,
-                 episode_ids: list[tuple[int, int]] | None = None, raw: bool = False) -> dict:
-    """Run ``episodes`` episodes per seed (or exactly ``episode_ids`` [(seed, i), ...]); JSON-ready summary."""
+                 record: str | None = None, record_episodes: int = 1, record_failures: bool = False,
+                 progress: bool = False, episode_ids: list[tuple[int, int]] | None = None, raw: bool = False) -> dict:
+    """Run ``episodes`` episodes per seed (or exactly ``episode_ids`` [(seed, i), ...]); JSON-ready summary.
+    With ``record``, the video holds the first ``record_episodes`` episodes, or with ``record_failures`` the
+    first that many failed ones (each episode is recorded and dropped if it succeeds)."""
     ids = episode_ids if episode_ids is not None else [(s, i) for s in seeds for i in range(episodes)]
     runner = EpisodeRunner(task, obs, max_steps=max_steps, stop_on_success=stop_on_success)
     recorder = None
@@ -162,10 +164,17 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(ids), desc=f"{runner.task.name} eval", unit="ep", dynamic_ncols=True)
+    recorded: list[tuple[int, int]] = []
     try:
-        for n, (s, i) in enumerate(ids):
-            rec = recorder if recorder is not None and n < record_episodes else None
+        for s, i in ids:
+            rec = recorder if recorder is not None and len(recorded) < record_episodes else None
+            mark = rec.mark() if rec is not None else 0
             results.append(runner.run_episode(policy, s, i, layouts=layouts, recorder=rec))
+            if rec is not None:
+                if record_failures and results[-1].success:
+                    rec.drop_from(mark)
+                else:
+                    recorded.append((s, i))
             if bar:
                 bar.update(1)
                 bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
@@ -175,8 +184,9 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
         if recorder is not None:
             recorder.close()
         runner.close()
-    return summarize(runner, results, policy, seeds=sorted({s for s, _ in ids}), layouts=layouts, record=record,
-                     raw=raw)
+    return summarize(runner, results, policy, seeds=sorted({s for s, _ in ids}), layouts=layouts,
+                     record=record if recorded else None, raw=raw) | (
+        {"recorded_episodes": [{"seed": s, "episode": i} for s, i in recorded]} if record else {})
 
 
 def summarize(runner: EpisodeRunner, results: list[EpisodeResult], policy, *, seeds, layouts, record,

@@ -1,6 +1,8 @@
 """Episode videos a person can look at: the camera's RGB image with a top-down inset of the cloud.
 
-Written with imageio: ``.mp4`` through its ffmpeg plugin (imageio-ffmpeg), ``.gif`` through Pillow.
+Written with imageio: ``.mp4`` through its ffmpeg plugin (imageio-ffmpeg), ``.gif`` through Pillow; a
+``.png`` is a contact sheet instead, one row per episode of SHEET_COLUMNS frames evenly spaced from
+its first to its last (half size), to see many episodes at a glance.
 """
 
 from __future__ import annotations
@@ -32,14 +34,27 @@ def cloud_inset(points: np.ndarray, bounds, size: int) -> np.ndarray:
     return img
 
 
+SHEET_COLUMNS = 6
+
+
+def contact_sheet(episodes: list[list[np.ndarray]], columns: int = SHEET_COLUMNS) -> np.ndarray:
+    """Episodes of (H, W, 3) frames -> one (rows * H/2, columns * W/2, 3) image, a row per episode."""
+    rows = []
+    for frames in episodes:
+        idx = np.linspace(0, len(frames) - 1, columns).round().astype(int)
+        rows.append(np.concatenate([frames[i][::2, ::2] for i in idx], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
 class Recorder:
     """Collects frames of the recorded episodes and writes them on ``close()``."""
 
     def __init__(self, path: str, obs: ObsConfig, size: int = 256, fps: int = 20):
-        if not path.lower().endswith((".mp4", ".gif")):
-            raise ValueError(f"--record needs a .mp4 or .gif path, got {path!r}")
+        if not path.lower().endswith((".mp4", ".gif", ".png")):
+            raise ValueError(f"--record needs a .mp4, .gif or .png path, got {path!r}")
         self.path, self.obs, self.size, self.fps = path, obs, size, fps
         self.frames: list[np.ndarray] = []
+        self._starts: list[int] = []  # where each marked episode begins in `frames`
 
     def frame(self, pipeline, points: np.ndarray | None) -> None:
         rgb = pipeline.rgb(self.size)
@@ -52,12 +67,25 @@ class Recorder:
         rgb[4:4 + inset.shape[0], 4:4 + inset.shape[1]] = inset
         self.frames.append(rgb)
 
+    def mark(self) -> int:
+        """An episode begins here (a contact sheet's next row); drop_from(mark) forgets it."""
+        self._starts.append(len(self.frames))
+        return len(self.frames)
+
+    def drop_from(self, mark: int) -> None:
+        del self.frames[mark:]
+        self._starts = [s for s in self._starts if s < mark]
+
     def close(self) -> None:
         if not self.frames:
             return
         import imageio.v2 as imageio
 
-        if self.path.lower().endswith(".gif"):
+        if self.path.lower().endswith(".png"):
+            bounds = [s for s in self._starts if s > 0] if self._starts else []
+            episodes = [e for e in np.split(np.arange(len(self.frames)), bounds) if len(e)]
+            imageio.imwrite(self.path, contact_sheet([[self.frames[i] for i in e] for e in episodes]))
+        elif self.path.lower().endswith(".gif"):
             imageio.mimsave(self.path, self.frames, duration=1.0 / self.fps, loop=0)
         else:
             imageio.mimsave(self.path, self.frames, fps=self.fps, macro_block_size=1)

@@ -82,6 +82,7 @@ def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys
 @pytest.mark.parametrize("argv, message", [
     (["--ckpt", "/nonexistent/model.pt"], "fp-eval: error: /nonexistent/model.pt"),
     (["--seeds", "x"], "fp-eval: error: bad seed list 'x'"),
+    (["--record-failures"], "fp-eval: error: --record-failures needs --record PATH"),
 ])
 def test_fp_eval_errors_are_one_line(tiny_checkpoint, argv, message, capsys):
     if argv[0] != "--ckpt":

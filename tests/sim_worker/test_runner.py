@@ -124,3 +124,48 @@ def test_expert_succeeds_on_the_five_reference_tasks():
     for task in DEFAULT_TASKS.split(","):
         s = check(task, episodes=5, seed=0)
         assert s["success_rate"] >= 0.6, (task, s["success_rate"])
+
+
+def test_record_failures_keeps_only_failed_episodes(tmp_path, monkeypatch):
+    """Episode 0 counts as a success (its outcome is overridden), episodes 1 and 2 fail: with
+    record_failures and record_episodes 1 the video holds episode 1 alone."""
+    import dataclasses
+
+    real = EpisodeRunner.run_episode
+
+    def outcome_by_episode(self, policy, seed, episode, **kw):
+        return dataclasses.replace(real(self, policy, seed, episode, **kw), success=episode == 0)
+
+    monkeypatch.setattr(EpisodeRunner, "run_episode", outcome_by_episode)
+    video = tmp_path / "failures.gif"
+    s = run_episodes("reach", RandomPolicy(4, chunk=4), seeds=[3], episodes=3, max_steps=12, record=str(video),
+                     record_episodes=1, record_failures=True)
+    assert [e["success"] for e in s["episodes"]] == [True, False, False]
+    assert s["recorded_episodes"] == [{"seed": 3, "episode": 1}] and s["record"] == str(video)
+    import imageio.v2 as imageio
+
+    assert len(imageio.mimread(video)) == 13                      # one episode: its reset frame + 12 steps
+
+    none = tmp_path / "none.gif"
+    monkeypatch.setattr(EpisodeRunner, "run_episode", lambda self, *a, **kw: dataclasses.replace(
+        real(self, *a, **kw), success=True))
+    s = run_episodes("reach", RandomPolicy(4, chunk=4), seeds=[3], episodes=2, max_steps=12, record=str(none),
+                     record_failures=True)
+    assert s["recorded_episodes"] == [] and s["record"] is None and not none.exists()
+
+
+def test_a_png_record_is_a_contact_sheet_with_a_row_per_episode(tmp_path):
+    import imageio.v2 as imageio
+
+    from flowpolicy.sim_worker.video import SHEET_COLUMNS
+
+    sheet = tmp_path / "sheet.png"
+    s = run_episodes("reach", RandomPolicy(4, chunk=4), seeds=[3], episodes=3, max_steps=8, record=str(sheet),
+                     record_episodes=2)
+    assert s["recorded_episodes"] == [{"seed": 3, "episode": 0}, {"seed": 3, "episode": 1}]
+    assert imageio.imread(sheet).shape == (2 * 128, SHEET_COLUMNS * 128, 3)   # half-size frames of 256
+
+
+def test_a_record_path_of_another_kind_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="needs a .mp4, .gif or .png path"):
+        run_episodes("reach", RandomPolicy(4), seeds=[0], episodes=1, max_steps=2, record=str(tmp_path / "x.avi"))
