@@ -47,6 +47,14 @@ def override(base: list[str], extra: list[str]) -> list[str]:
     return without(base, {a for a in extra if a.startswith("--")}) + extra
 
 
+def dataset_points(data: Path) -> int | None:
+    """How many points per frame a collected dataset holds (its observation attrs); None if not collected."""
+    if not data.exists():
+        return None
+    import zarr
+    return int(zarr.open_group(str(data), mode="r").attrs["observation"]["n_points"])
+
+
 def probe_argvs(run: Run, s: Settings, data: Path, ckpt: Path, out: Path, extra: list[str]) -> tuple[list, list]:
     """-> (fp-train argv, fp-eval argv): the matrix's training command with the extra fp-train arguments."""
     train = override(train_argv(run, replace(s, rollout_episodes=0), data, ckpt), extra)
@@ -55,8 +63,14 @@ def probe_argvs(run: Run, s: Settings, data: Path, ckpt: Path, out: Path, extra:
 
 def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, docs: Path, extra: list[str],
               commands: Commands, log=print) -> tuple[dict, Path]:
-    """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is)."""
+    """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is).
+    A probe of another point count (`--n-points` in `extra`) than the matrix's dataset holds trains on demos
+    collected at that count (the same demo layouts and seed), in <data_work>/data/<task>-<n>pts.zarr."""
     data, ckpt = data_work / "data" / f"{run.task}.zarr", work / name / run.task / f"{run.method}-s{run.seed}.pt"
+    n_points = int(extra[extra.index("--n-points") + 1]) if "--n-points" in extra[:-1] else s.n_points
+    if n_points != (dataset_points(data) or s.n_points):
+        s = replace(s, n_points=n_points)
+        data = data_work / "data" / f"{run.task}-{n_points}pts.zarr"
     out = ckpt.with_suffix(".validation.json")
     train, evaluate = probe_argvs(run, s, data, ckpt, out, extra)
     header = ensure_trained(run.task, s, data, ckpt, train, commands, log,

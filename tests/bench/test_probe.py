@@ -145,3 +145,30 @@ def test_the_declared_split_is_disjoint_and_covers_every_group():
     assert set(DEV_TASKS.values()) | set(TEST_TASKS.values()) == set(groups)
     for task in [*DEV_TASKS, *TEST_TASKS]:
         assert resolve_task(task).kind == "metaworld"
+
+
+def test_a_probe_of_another_point_count_collects_its_own_demos(tmp_path):
+    calls = {}
+
+    def collect(argv):
+        calls["fp-collect"] = argv
+        out = argv[argv.index("--out") + 1]
+        make_toy_dataset(out, episodes=3, length=20, n_points=96, task="door-open",
+                         observation=ObsConfig.for_task("door-open", n_points=96).to_dict())
+        return 0
+
+    def train(argv):
+        calls["fp-train"] = argv
+        return 3                                   # stop here: what was collected and trained on is the point
+
+    s = Settings(**results_matrix.SETTINGS)
+    with pytest.raises(probe.ResultsError, match="fp-train exited with status 3"):
+        probe.run_probe(Run("door-open", "flowpolicy", 0), s, "pts96", tmp_path / "matrix", tmp_path / "probes",
+                        tmp_path / "docs", ["--n-points", "96"], {"fp-collect": collect, "fp-train": train},
+                        log=lambda line: None)
+    collected = calls["fp-collect"]
+    assert collected[collected.index("--n-points") + 1] == "96"
+    data = tmp_path / "matrix" / "data" / "door-open-96pts.zarr"
+    assert (data / "data").is_dir() and not (tmp_path / "matrix" / "data" / "door-open.zarr").exists()
+    trained = calls["fp-train"]
+    assert trained[trained.index("--data") + 1] == str(data) and trained.count("--n-points") == 1
