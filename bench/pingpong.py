@@ -130,10 +130,10 @@ def sync_round_trips(target: str, payload: bytes, n: int) -> list[float]:
     return out
 
 
-async def aio_round_trips(target: str, payload: bytes, n: int) -> list[float]:
-    """n closed-loop round trips on one stream with grpc.aio; seconds each."""
+async def aio_round_trips(target: str, payload: bytes, n: int, method: str = METHOD) -> list[float]:
+    """n closed-loop round trips on one stream of `method` with grpc.aio, bytes in and out; seconds each."""
     async with grpc.aio.insecure_channel(target) as ch:
-        call = ch.stream_stream(METHOD, request_serializer=_identity, response_deserializer=_identity)()
+        call = ch.stream_stream(method, request_serializer=_identity, response_deserializer=_identity)()
         out = []
         for _ in range(n):
             t0 = time.perf_counter()

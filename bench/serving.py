@@ -9,7 +9,8 @@ OMP_NUM_THREADS=--torch-threads and the in-process call torch.set_num_threads(--
 so all latency figures use the same compute. Two more floors separate the platform's cost from
 fp-serve's: the ping-pong server with a busy pass as long as the in-process call on a worker thread
 (`pingpong --think-ms`) and on its event loop (`--think-inline`), beside a third fp-serve with
-`--inline-max-ms 1000` (a lone request computed on the event loop). `fp-bench serve` is `serve()`:
+`--inline-max-ms 1000` (a lone request computed on the event loop), and the same Act bytes sent to
+fp-serve without the client library (what its codec and session cost). `fp-bench serve` is `serve()`:
 this run without the throughput part, summarized.
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from flowpolicy.client import AsyncPolicyClient, PolicyClient
 from flowpolicy.server.models import BACKENDS
+from flowpolicy.v1 import policy_pb2 as pb
 
 from . import pingpong
 from .harness import (fp_serve, metric_totals, pingpong_server, print_latency, random_model, random_observation,
@@ -174,11 +176,13 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, 10))
         asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, 10))
         asyncio.run(act_latency_aio(inline_addr, obs, 10))
+        act = "/" + pb.DESCRIPTOR.services_by_name["PolicyService"].full_name + "/Act"
         per_round = max(1, n_latency // rounds)
         parts: dict[str, list[float]] = {}
         samples: dict[str, list[float]] = {k: [] for k in
                                            ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio",
-                                            "pingpong_think_aio", "pingpong_think_inline_aio", "grpc_act_aio_inline")}
+                                            "pingpong_think_aio", "pingpong_think_inline_aio", "grpc_act_aio_inline",
+                                            "grpc_act_raw_aio")}
         for _ in range(rounds):
             samples["in_process"] += local.round_trips(per_round)
             samples["grpc_act_sync"] += act_latency_sync(session, obs, per_round, parts)
@@ -188,6 +192,9 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
             samples["pingpong_think_aio"] += asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, per_round))
             samples["pingpong_think_inline_aio"] += asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, per_round))
             samples["grpc_act_aio_inline"] += asyncio.run(act_latency_aio(inline_addr, obs, per_round))
+            # the same Act bytes without the client library (no codec, no session): what the library costs
+            samples["grpc_act_raw_aio"] += asyncio.run(pingpong.aio_round_trips(addrs["batching_on"], payload,
+                                                                                per_round, act))
         session.close()
         tput: dict[str, dict[int, list[dict]]] = {m: {n: [] for n in streams} for m in modes}
         for _ in range(rounds):
@@ -245,6 +252,7 @@ def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests
         # The same two with the pass on the event loop (pingpong --think-inline, fp-serve --inline-max-ms).
         "floor_think_inline_p50_ms": lat["pingpong_think_inline_aio"]["p50_ms"],
         "grpc_inline_p50_ms": lat["grpc_act_aio_inline"]["p50_ms"],
+        "grpc_raw_client_p50_ms": lat["grpc_act_raw_aio"]["p50_ms"],
         "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
         "latency": lat, "load_average": r["load_average"],
     }
