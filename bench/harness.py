@@ -67,12 +67,15 @@ def fp_serve(ckpt: Path, ready: Path, threads: int, *flags: str, metrics_port: i
     return process(cmd, ready, env={"OMP_NUM_THREADS": str(threads)}, timeout=timeout)
 
 
+def _metrics_text(metrics_port: int) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
+        return r.read().decode()
+
+
 def metric_totals(metrics_port: int, names: tuple[str, ...]) -> dict[str, float]:
     """Each named series of fp-serve's /metrics summed over its labels (0.0 if absent)."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
-        text = r.read().decode()
     vals = dict.fromkeys(names, 0.0)
-    for line in text.splitlines():
+    for line in _metrics_text(metrics_port).splitlines():
         name = line.split("{", 1)[0].split(" ", 1)[0]
         if name in vals:
             vals[name] += float(line.rsplit(" ", 1)[1])
@@ -82,10 +85,8 @@ def metric_totals(metrics_port: int, names: tuple[str, ...]) -> dict[str, float]
 def histogram_buckets(metrics_port: int, name: str) -> dict[float, float]:
     """A histogram of fp-serve's /metrics: upper bound (seconds, inf for +Inf) -> cumulative count,
     summed over its labels."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10) as r:
-        text = r.read().decode()
     out: dict[float, float] = {}
-    for line in text.splitlines():
+    for line in _metrics_text(metrics_port).splitlines():
         if line.startswith(name + "_bucket{"):
             le = line.split('le="', 1)[1].split('"', 1)[0]
             bound = float("inf") if le == "+Inf" else float(le)
