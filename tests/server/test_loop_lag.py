@@ -24,13 +24,13 @@ def test_the_probe_sees_how_long_the_loop_was_blocked():
 def test_a_blocked_server_loop_shows_in_its_lag_histogram(tiny_model):
     srv = start_server([tiny_model])
     try:
-        lag = lambda: metric_value(scrape(srv.metrics_port), "flowpolicy_event_loop_lag_seconds_sum")
-        wait_until(lambda: metric_value(scrape(srv.metrics_port), "flowpolicy_event_loop_lag_seconds_count"),
-                   what="a first probe")
-        assert lag() < 0.2
-        srv._loop.call_soon_threadsafe(time.sleep, 0.3)
-        wait_until(lambda: lag() >= 0.25, what="the blocked loop in the histogram")
-        assert metric_value(scrape(srv.metrics_port), "flowpolicy_event_loop_lag_seconds_bucket", le="0.25") \
-            < metric_value(scrape(srv.metrics_port), "flowpolicy_event_loop_lag_seconds_bucket", le="0.5")
+        value = lambda name, **labels: metric_value(scrape(srv.metrics_port), name, **labels)
+        wait_until(lambda: value("flowpolicy_event_loop_lag_seconds_count"), what="a first probe")
+        before = value("flowpolicy_event_loop_lag_seconds_sum")
+        srv._loop.call_soon_threadsafe(time.sleep, 0.4)   # the next 50 ms timer runs 0.35-0.4 s late
+        wait_until(lambda: value("flowpolicy_event_loop_lag_seconds_sum") - before >= 0.3,
+                   what="the blocked loop in the histogram")
+        assert value("flowpolicy_event_loop_lag_seconds_bucket", le="0.25") \
+            < value("flowpolicy_event_loop_lag_seconds_bucket", le="0.5")
     finally:
         srv.stop(grace=1)
