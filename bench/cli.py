@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 
@@ -82,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--streams", default="1,8,32,64")
     tp.add_argument("--duration", type=float, default=6.0, help="seconds measured per point (over all rounds)")
     tp.add_argument("--plot", default="throughput.png")
+    tp.add_argument("--serve-flags", default="", help="more fp-serve flags for its servers, one string "
+                    "(e.g. \"--batch-wait returning\")")
     tp.add_argument("--json")
 
     sw = sub.add_parser("swap", help="new model versions dropped into fp-serve --models-dir under load")
@@ -105,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     ov.add_argument("--short-fraction", type=float, default=0.25, help="share of streams with the short budget")
     ov.add_argument("--rounds", type=int, default=2, help="the two phases alternate this many times")
     ov.add_argument("--max-queue", type=int, help="the server's --max-queue (default: fp-serve's, 256)")
+    ov.add_argument("--serve-flags", default="", help="more fp-serve flags, one string (e.g. \"--gil-switch-ms 1\")")
     ov.add_argument("--json")
 
     pl = sub.add_parser("pipeline", help="observation pipeline cost per step at 84 and 128")
@@ -212,7 +216,8 @@ def _main(argv: list[str] | None) -> int:
     elif args.cmd == "throughput":
         from . import throughput
         result = throughput.run(args.preset, args.points, args.server_threads,
-                                [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot)
+                                [int(x) for x in args.streams.split(",")], args.duration, plot=args.plot,
+                                server_args=tuple(shlex.split(args.serve_flags)))
     elif args.cmd == "swap":
         from . import swap
         result = swap.run(args.preset, args.points, args.streams, args.swaps, args.interval,
@@ -221,7 +226,8 @@ def _main(argv: list[str] | None) -> int:
         from . import overload
         result = overload.run(args.preset, args.points, args.server_threads, args.streams, args.channels,
                               args.in_flight, args.duration, args.budget_ms, args.short_fraction, args.rounds,
-                              server_args=("--max-queue", str(args.max_queue)) if args.max_queue else ())
+                              server_args=(("--max-queue", str(args.max_queue)) if args.max_queue else ())
+                              + tuple(shlex.split(args.serve_flags)))
     elif args.cmd == "pipeline":
         from . import obs_pipeline
         result = obs_pipeline.run(args.task, [int(x) for x in args.sizes.split(",")], args.steps)

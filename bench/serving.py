@@ -139,7 +139,7 @@ async def throughput(addr: str, streams: int, duration_s: float, n_points: int, 
 
 
 def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: float, streams: list[int],
-        rounds: int = 3, backend: str = "auto") -> dict:
+        rounds: int = 3, backend: str = "auto", server_args: tuple[str, ...] = ()) -> dict:
     """All servers run at once; the measurements are interleaved in `rounds` so that load from
     other processes on a shared machine hits every variant alike (medians over rounds)."""
     with tempfile.TemporaryDirectory(prefix="fp-bench-serving-") as tmp, ExitStack() as stack:
@@ -153,7 +153,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         for m, (batch, delay_ms) in modes.items():
             info = stack.enter_context(fp_serve(ckpt, tmp / f"{m}.json", threads, "--backend", backend,
                                                 "--max-batch-size", str(batch), "--max-delay-ms", str(delay_ms),
-                                                metrics_port=0))
+                                                *server_args, metrics_port=0))
             addrs[m] = f"127.0.0.1:{info['port']}"
             mports[m] = info["metrics_port"]
         # Latency only: batching on, and a lone request at an idle model computed on the event loop.

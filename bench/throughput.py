@@ -49,9 +49,10 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
 
 
 def run(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
-        duration_s: float = 6.0, rounds: int = 2, plot: str | None = None) -> dict:
+        duration_s: float = 6.0, rounds: int = 2, plot: str | None = None, server_args: tuple[str, ...] = ()) -> dict:
+    """server_args: more fp-serve flags for its servers (batching on and off), e.g. ("--batch-wait", "returning")."""
     with torch_threads(threads):
-        r = serving.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds)
+        r = serving.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds, server_args=server_args)
         with tempfile.TemporaryDirectory() as tmp:
             model = ServedModel.load(make_random_checkpoint(Path(tmp) / "b.pt", preset, n_points), name="b",
                                      device="cpu", max_batch_size=max(streams))
@@ -76,7 +77,8 @@ def run(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1
             "worker_busy_on": on.get("worker_busy"), "server_pass_ms_on": on.get("server_pass_ms"),
             "bare_pass_ms": b * executed / bare[b] * 1e3,
         })
-    out = {"preset": preset, "n_points": n_points, "torch_threads": threads, "points": points,
+    out = {"preset": preset, "n_points": n_points, "torch_threads": threads, "server_args": list(server_args),
+           "points": points,
            "load_average": r["load_average"], **b32}
     at = {p["streams"]: p for p in points}
     ref = at.get(32) or points[-1]

@@ -58,6 +58,14 @@ def test_lifecycle_flags_refuse_bad_values_in_one_line(tmp_path, tiny_checkpoint
     assert "shares a token" in line
 
 
+
+@pytest.mark.parametrize("flag, value", [("--gil-switch-ms", "0"), ("--batch-wait", "soon")])
+def test_batching_flags_refuse_bad_values(tiny_checkpoint, flag, value):
+    p = fp_serve(["--ckpt", tiny_checkpoint, flag, value, "--port", "0"])
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and f"argument {flag}" in err.strip().splitlines()[-1] and "Traceback" not in err
+
+
 def test_a_models_dir_is_served_and_a_bad_file_in_it_is_skipped(tmp_path, tiny_checkpoint):
     models = tmp_path / "models"
     models.mkdir()
