@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--duration", type=float, default=6.0, help="seconds measured per point (over all rounds)")
     tp.add_argument("--plot", default="throughput.png")
     tp.add_argument("--serve-flags", default="", help="more fp-serve flags for its servers, one string "
-                    "(e.g. \"--batch-wait returning\")")
+                    "(e.g. \"--gil-switch-ms 5\")")
     tp.add_argument("--json")
 
     sw = sub.add_parser("swap", help="new model versions dropped into fp-serve --models-dir under load")

@@ -50,7 +50,7 @@ def plain_vs_folded_b32(preset: str, n_points: int, runs: int = 5) -> dict:
 
 def run(preset: str = "paper", n_points: int = 512, threads: int = 2, streams=(1, 8, 32, 64),
         duration_s: float = 6.0, rounds: int = 2, plot: str | None = None, server_args: tuple[str, ...] = ()) -> dict:
-    """server_args: more fp-serve flags for its servers (batching on and off), e.g. ("--batch-wait", "returning")."""
+    """server_args: more fp-serve flags for its servers (batching on and off), e.g. ("--gil-switch-ms", "5")."""
     with torch_threads(threads):
         r = serving.run(preset, n_points, threads, rounds, duration_s, list(streams), rounds, server_args=server_args)
         with tempfile.TemporaryDirectory() as tmp:

@@ -58,7 +58,6 @@ class DynamicBatcher:
         on_batch: OnBatch | None = None,
         deliver: Deliver = resolve_futures,
         inline_max_s: float = 0.0,
-        wait_for_returning: bool = False,
     ):
         if max_batch_size < 1:
             raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
@@ -74,10 +73,6 @@ class DynamicBatcher:
         self.on_batch = on_batch
         self.deliver = deliver
         self.inline_max_s = inline_max_s  # run_inline only for models whose lone pass takes at most this
-        # under load, also wait for the requests that were queued while the previous batch ran (their
-        # clients and the previous batch's come back together): one batch of both instead of two halves
-        self.wait_for_returning = wait_for_returning
-        self._queued_at_done = 0  # requests waiting when the previous batch ended
         self._solo_s: float | None = None  # the last batch-of-1 pass, seconds
         self._inline = False               # a caller runs a pass itself: the worker waits
         self._queue: collections.deque[Ticket] = collections.deque()  # may hold DROPPED tickets
@@ -200,8 +195,7 @@ class DynamicBatcher:
                 self._cv.wait()
             under_load = first.enqueued - self._last_done <= self.max_delay_s
             if under_load and not self._stopping:
-                target = min(self._last_size + (self._queued_at_done if self.wait_for_returning else 0),
-                             self.max_batch_size)
+                target = min(self._last_size, self.max_batch_size)
                 go_at = max(first.enqueued, self._last_done) + self.max_delay_s
                 while self._live < target and not self._stopping:
                     remaining = go_at - time.monotonic()
@@ -245,7 +239,6 @@ class DynamicBatcher:
                 with self._cv:  # idle again before the results go out: their callers may come right back
                     self._busy = False
                     self._last_done = time.monotonic()
-                    self._queued_at_done = self._live
             try:
                 if batch:
                     self.deliver(batch)

@@ -98,17 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch-size", type=_positive_int, default=32)
     p.add_argument("--max-delay-ms", type=_non_negative_float, default=2.0,
                    help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
-    p.add_argument("--batch-wait", choices=("previous", "returning"), default="previous",
-                   help="under load a batch waits (at most --max-delay-ms) for as many requests as the previous "
-                        "batch had (previous), or for those plus the ones queued while it ran (returning)")
     p.add_argument("--max-queue", type=_positive_int, default=256,
                    help="queued requests per model before RESOURCE_EXHAUSTED")
     p.add_argument("--inline-max-ms", type=_non_negative_float, default=0.0,
                    help="a lone request at an idle model runs on the event loop, without a thread hand-off, "
                         "when a pass of one takes at most this long (0 = always on the batcher thread)")
-    p.add_argument("--gil-switch-ms", type=_positive_float, default=None,
-                   help="Python's thread switch interval (sys.setswitchinterval; the interpreter's default is 5 ms): "
-                        "how long the batcher thread may wait for the event loop to hand over the interpreter lock")
+    p.add_argument("--gil-switch-ms", type=_positive_float, default=0.5,
+                   help="Python's thread switch interval (sys.setswitchinterval; the interpreter's own default is "
+                        "5 ms): how long a batcher thread may wait for a busy event loop to hand over the "
+                        "interpreter lock (default 0.5; docs/serving.md, Overload)")
     p.add_argument("--grace", type=_non_negative_float, default=10.0, help="seconds to drain on SIGTERM")
     p.add_argument("--tls-cert", help="PEM server certificate (enables TLS)")
     p.add_argument("--tls-key", help="PEM private key of --tls-cert")
@@ -268,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             host=args.host, port=args.port, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
             max_request_bytes=args.max_request_bytes,
             batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue,
-                                     args.inline_max_ms / 1e3, wait_for_returning=args.batch_wait == "returning"),
+                                     args.inline_max_ms / 1e3),
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
             auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
             zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),
@@ -286,8 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.tls_cert and not is_loopback(args.host):
             print(f"fp-serve: warning: --host {args.host} without --tls-cert/--tls-key: requests, answers and "
                   "bearer tokens cross the network unencrypted", file=sys.stderr, flush=True)
-        if args.gil_switch_ms is not None:
-            sys.setswitchinterval(args.gil_switch_ms / 1e3)
+        sys.setswitchinterval(args.gil_switch_ms / 1e3)
         if args.threads:
             # One process per machine is the usual deployment; on a shared host, oversubscribed OpenMP
             # threads spin against each other and latency collapses, so the count is a deliberate flag.

@@ -51,8 +51,6 @@ class BatchingOptions:
     # A lone request at an idle worker runs on the event loop itself when a pass of one takes at most
     # this (docs/serving.md, "Hot path"); 0 = always through the worker thread.
     inline_max_s: float = 0.0
-    # Under load, wait for the previous batch's requests and those queued meanwhile (DynamicBatcher).
-    wait_for_returning: bool = False
 
 
 class _Request:
@@ -86,7 +84,7 @@ class Engine:
         return DynamicBatcher(
             m.run_batch, max_batch_size=o.max_batch_size, max_delay_s=o.max_delay_s, max_queue=o.max_queue,
             name=m.name, on_batch=self.metrics.batch_hook(m.name) if self.metrics else None,
-            deliver=self._deliver, inline_max_s=o.inline_max_s, wait_for_returning=o.wait_for_returning)
+            deliver=self._deliver, inline_max_s=o.inline_max_s)
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:

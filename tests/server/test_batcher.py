@@ -118,28 +118,6 @@ def test_under_load_goes_as_soon_as_the_expected_batch_is_there(make):
     assert time.monotonic() - t0 < 2.0
 
 
-def test_wait_for_returning_merges_the_queued_with_the_previous_batch_s_clients(make):
-    model = GatedDoubler(gated=True)
-    b = make(model, max_batch_size=8, max_delay_s=5.0, wait_for_returning=True)  # a timeout: a 5 s wait
-    first = submit(b, 0)
-    assert model.entered.wait(5)
-    queued = [submit(b, i) for i in (1, 2)]  # arrive while [0] runs
-    model.gate.set()
-    first.result(5)
-    t0 = time.monotonic()
-    back = submit(b, 3)                      # [0]'s client comes back: one batch of three, not [1, 2] then [3]
-    assert {f.result(5)[1].batch_size for f in (*queued, back)} == {3}
-    assert model.batches == [[0], [1, 2, 3]] and time.monotonic() - t0 < 2.0
-
-
-def test_wait_for_returning_adds_no_wait_for_one_client(make):
-    b = make(GatedDoubler(), max_batch_size=8, max_delay_s=0.5, wait_for_returning=True)
-    t0 = time.monotonic()
-    for i in range(3):                       # one closed-loop client: nothing else is coming
-        assert submit(b, i).result(5)[1].batch_size == 1
-    assert time.monotonic() - t0 < 0.5      # a wait for company would cost 0.5 s per request
-
-
 def test_full_queue_refuses_with_resource_exhausted(make):
     model = GatedDoubler(gated=True)
     b = make(model, max_batch_size=2, max_delay_s=0.0, max_queue=3)
