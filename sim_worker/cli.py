@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with its own stream (default 1)")
     p.add_argument("--seed", type=int, default=0, help="environment seed: episode i gets the layout of (seed, i)")
     p.add_argument("--json", help="write the summary here")
-    p.add_argument("--record", help="video (.mp4 / .gif) of the first episode (worker 0)")
+    p.add_argument("--record", help="video (.mp4 / .gif) or .png contact sheet of the first episode (worker 0)")
     p.add_argument("--max-steps", type=int, help="steps per episode (default: the task family's)")
     p.add_argument("--full-episodes", action="store_true", help="run every episode to max steps (default: stop at success)")
     p.add_argument("--timeout", type=float, default=5.0, help="deadline per call in seconds (default 5)")
