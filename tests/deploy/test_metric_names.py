@@ -39,9 +39,10 @@ def test_promql_reader_finds_names_and_labels():
 
 def test_contract_table_is_read():
     metrics = contract_metrics()
-    assert len(metrics) == 12
+    assert len(metrics) == 13
     assert metrics["flowpolicy_request_duration_seconds"].type == "histogram"
     assert metrics["flowpolicy_requests_total"].labels == {"model", "code", "transport"}
+    assert metrics["flowpolicy_event_loop_lag_seconds"].labels == frozenset()   # one per server
 
 
 def test_rules_and_dashboard_use_only_contract_metrics():
