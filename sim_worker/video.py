@@ -82,7 +82,7 @@ class Recorder:
         import imageio.v2 as imageio
 
         if self.path.lower().endswith(".png"):
-            bounds = [s for s in self._starts if s > 0] if self._starts else []
+            bounds = [s for s in self._starts if s > 0]  # the first episode starts at frame 0
             episodes = [e for e in np.split(np.arange(len(self.frames)), bounds) if len(e)]
             imageio.imwrite(self.path, contact_sheet([[self.frames[i] for i in e] for e in episodes]))
         elif self.path.lower().endswith(".gif"):
