@@ -108,7 +108,8 @@ def matrix(args, data=results_matrix) -> Matrix:
     if data.NEXT is None:
         raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
                          "the declared matrix runs without --next")
-    return _own_matrix(args, data.NEXT, defaults, runs, f"{PROG} --next", "--next")
+    own_runs = tuple(parse_run(r, data) for r in data.NEXT["runs"]) if "runs" in data.NEXT else runs
+    return _own_matrix(args, data.NEXT, defaults, own_runs, f"{PROG} --next", "--next")
 
 
 def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str, flag: str) -> Matrix:

@@ -57,10 +57,16 @@ RUNS = (
 SHIPPED = {"door-open/flowpolicy/s1": "checkpoints/door-open.pt"}
 
 # A next matrix runs beside the declared one (`fp-bench results --next`), in its own folders, so that the
-# declared table stays whole until the next one has every row; None while none is in progress. E.g.
-#   {"folder": "steps4000", "work": "runs/results-4000", "report": "runs/results-4000/RESULTS.md",
-#    "settings": {"steps": 4000, "eval_every": 500}}
-NEXT = None
+# declared table stays whole until the next one has every row; None while none is in progress. Its "runs"
+# (default: RUNS) name the runs it has. In progress: the development tasks at the test set's recipe (4000 steps,
+# bf16), training seed 0, FlowPolicy first: does the recipe chosen for the test set keep the five-task table?
+NEXT = {
+    "folder": "dev-steps4000-bf16", "work": "runs/results-dev-4000-bf16",
+    "report": "runs/results-dev-4000-bf16/RESULTS.md",
+    "settings": {"steps": 4000, "eval_every": 500, "precision": "bf16"},
+    "runs": tuple(f"{task}/{method}/s0" for method in METHODS
+                  for task in ("door-open", "assembly", "button-press-wall", "drawer-open", "hammer")),
+}
 
 
 # The test set's runs: every test task, both methods, training seed 0, the development recipe with the

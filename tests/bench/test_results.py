@@ -307,6 +307,25 @@ def test_the_next_matrix_has_its_own_folders_settings_and_report(pipeline, tmp_p
     assert "door-open/ddim/s0" in capsys.readouterr().out
 
 
+def test_a_next_matrix_may_name_its_own_runs(tmp_path, capsys):
+    data = _data(folder="dev", work=str(tmp_path / "w"), settings={"steps": 4000},
+                 runs=("hammer/flowpolicy/s0", "hammer/ddim/s0"))
+    m = results.matrix(results.build_parser(data).parse_args(["--next"]), data)
+    assert m.runs == (Run("hammer", "flowpolicy", 0), Run("hammer", "ddim", 0))
+    assert results.main(["--next", "--list"], data=data) == 0
+    listed = capsys.readouterr().out
+    assert "hammer/ddim/s0" in listed and "door-open" not in listed
+    bad = _data(folder="dev", work=str(tmp_path / "w"), settings={}, runs=("hammer/sgd/s0",))
+    assert results.main(["--next", "--list"], data=bad) == 2
+    assert "sgd" in capsys.readouterr().err
+
+
+def test_the_declared_next_matrix_runs_development_tasks_at_the_test_recipe():
+    nxt = results_matrix.NEXT
+    assert nxt["settings"] == results_matrix.TEST["settings"]
+    assert {parse_run(r)[0] for r in nxt["runs"]} <= set(results_matrix.DEV_TASKS)
+
+
 def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
     assert results.main(["--next", "--list"], data=_data()) == 2
     err = capsys.readouterr().err.strip().splitlines()
