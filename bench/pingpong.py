@@ -12,7 +12,9 @@ With `--think-ms`, each message is handed to a worker thread that computes for t
 GIL released, as torch's kernels do) and hands the reply back to the event loop with
 `call_soon_threadsafe`: the floor of any server that computes on a thread of its own, i.e. the
 transport plus the thread and process wake-ups around a pass of that length, without fp-serve's code.
-With `--think-inline` as well, the pass runs on the event loop itself (no thread hand-off).
+With `--think-inline` as well, the pass runs on the event loop itself (no thread hand-off). With
+`--sync-server`, the server is gRPC's blocking one (a thread of its pool per stream) and the pass runs on
+the stream's own thread: the floor of a sync-server design with a thread per stream.
 """
 
 from __future__ import annotations
@@ -113,6 +115,32 @@ async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None, 
     await server.stop(0.5)
 
 
+def serve_sync(host: str, port: int, reply_bytes: int, ready_file: str | None, think_ms: float = 0.0) -> None:
+    """gRPC's blocking server: each stream's messages are answered on the pool thread that serves the
+    stream, after compute_for(think_ms) on that same thread."""
+    from concurrent import futures
+    reply = b"\x01" * reply_bytes
+
+    def exchange(request_iterator, context):
+        for _ in request_iterator:
+            if think_ms > 0:
+                compute_for(think_ms / 1000)
+            yield reply
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=16), options=[("grpc.so_reuseport", 0)])
+    handler = grpc.method_handlers_generic_handler("flowpolicy.bench.PingPong", {
+        "Exchange": grpc.stream_stream_rpc_method_handler(exchange, _identity, _identity)})
+    server.add_generic_rpc_handlers((handler,))
+    bound = server.add_insecure_port(f"{host}:{port}")
+    server.start()
+    _ready(ready_file, {"port": bound})
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()
+    server.stop(0.5).wait()
+
+
 def sync_round_trips(target: str, payload: bytes, n: int) -> list[float]:
     """n closed-loop round trips on one stream with the blocking API; seconds each."""
     with grpc.insecure_channel(target) as ch:
@@ -188,11 +216,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--think-ms", type=float, default=0.0,
                    help="gRPC: compute this long on a worker thread before each reply (default 0: answer at once)")
     p.add_argument("--think-inline", action="store_true", help="compute --think-ms on the event loop, not a thread")
+    p.add_argument("--sync-server", action="store_true",
+                   help="gRPC's blocking server instead of grpc.aio; --think-ms runs on the stream's own thread")
     args = p.parse_args(argv)
     if args.think_ms < 0:
         p.error(f"--think-ms must be >= 0, got {args.think_ms}")
+    if args.sync_server and (args.zenoh_listen or args.think_inline):
+        p.error("--sync-server is a gRPC server whose passes run on the stream's thread: "
+                "drop --zenoh-listen and --think-inline")
     if args.zenoh_listen:
         serve_zenoh(args.zenoh_listen, args.reply_bytes, args.ready_file)
+    elif args.sync_server:
+        serve_sync(args.host, args.port, args.reply_bytes, args.ready_file, args.think_ms)
     else:
         asyncio.run(serve(args.host, args.port, args.reply_bytes, args.ready_file, args.think_ms, args.think_inline))
     return 0

@@ -8,7 +8,8 @@ Batching off = --max-batch-size 1; on = --max-batch-size 32 --max-delay-ms 2. Th
 OMP_NUM_THREADS=--torch-threads and the in-process call torch.set_num_threads(--torch-threads),
 so all latency figures use the same compute. Two more floors separate the platform's cost from
 fp-serve's: the ping-pong server with a busy pass as long as the in-process call on a worker thread
-(`pingpong --think-ms`) and on its event loop (`--think-inline`), beside a third fp-serve with
+(`pingpong --think-ms`), on its event loop (`--think-inline`) and on the stream's own thread of gRPC's
+blocking server (`--sync-server`, the thread-per-stream design), beside a third fp-serve with
 `--inline-max-ms 1000` (a lone request computed on the event loop), and the same Act bytes sent to
 fp-serve without the client library (what its codec and session cost). `fp-bench serve` is `serve()`:
 this run without the throughput part, summarized.
@@ -169,19 +170,24 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         tpi = stack.enter_context(pingpong_server(tmp / "tpi.json", resp.ByteSize(), "--think-ms", f"{think_ms:.4f}",
                                                   "--think-inline"))
         tpi_addr = f"127.0.0.1:{tpi['port']}"
+        tps = stack.enter_context(pingpong_server(tmp / "tps.json", resp.ByteSize(), "--think-ms", f"{think_ms:.4f}",
+                                                  "--sync-server"))
+        tps_addr = f"127.0.0.1:{tps['port']}"
         client = stack.enter_context(PolicyClient(addrs["batching_on"], timeout_s=30))
         session = client.session()
         act_latency_sync(session, obs, 10)
         pingpong.sync_round_trips(pp_addr, payload, 20)
         asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, 10))
         asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, 10))
+        asyncio.run(pingpong.aio_round_trips(tps_addr, payload, 10))
         asyncio.run(act_latency_aio(inline_addr, obs, 10))
         act = "/" + pb.DESCRIPTOR.services_by_name["PolicyService"].full_name + "/Act"
         per_round = max(1, n_latency // rounds)
         parts: dict[str, list[float]] = {}
         samples: dict[str, list[float]] = {k: [] for k in
                                            ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio",
-                                            "pingpong_think_aio", "pingpong_think_inline_aio", "grpc_act_aio_inline",
+                                            "pingpong_think_aio", "pingpong_think_inline_aio", "pingpong_think_sync_server_aio",
+                                            "grpc_act_aio_inline",
                                             "grpc_act_raw_aio")}
         for _ in range(rounds):
             samples["in_process"] += local.round_trips(per_round)
@@ -191,6 +197,8 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
             samples["pingpong_aio"] += asyncio.run(pingpong.aio_round_trips(pp_addr, payload, per_round))
             samples["pingpong_think_aio"] += asyncio.run(pingpong.aio_round_trips(tpp_addr, payload, per_round))
             samples["pingpong_think_inline_aio"] += asyncio.run(pingpong.aio_round_trips(tpi_addr, payload, per_round))
+            samples["pingpong_think_sync_server_aio"] += asyncio.run(pingpong.aio_round_trips(tps_addr, payload,
+                                                                                              per_round))
             samples["grpc_act_aio_inline"] += asyncio.run(act_latency_aio(inline_addr, obs, per_round))
             # the same Act bytes without the client library (no codec, no session): what the library costs
             samples["grpc_act_raw_aio"] += asyncio.run(pingpong.aio_round_trips(addrs["batching_on"], payload,
@@ -252,6 +260,8 @@ def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests
         # The same two with the pass on the event loop (pingpong --think-inline, fp-serve --inline-max-ms).
         "floor_think_inline_p50_ms": lat["pingpong_think_inline_aio"]["p50_ms"],
         "grpc_inline_p50_ms": lat["grpc_act_aio_inline"]["p50_ms"],
+        # ... and on the stream's own thread of gRPC's blocking server (the thread-per-stream design).
+        "floor_think_sync_server_p50_ms": lat["pingpong_think_sync_server_aio"]["p50_ms"],
         "grpc_raw_client_p50_ms": lat["grpc_act_raw_aio"]["p50_ms"],
         "breakdown_p50_ms": r["breakdown_p50_ms"], "backend": r["backend"],
         "latency": lat, "load_average": r["load_average"],

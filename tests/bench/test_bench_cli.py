@@ -101,6 +101,7 @@ def test_all_quick_writes_every_figure(tmp_path):
         assert serve[key] == serve[key] and serve[key] is not None  # present and not NaN
     assert serve["grpc_p50_ms"] > serve["floor_p50_ms"] > 0  # a real call costs more than the bare transport
     assert serve["floor_think_p50_ms"] > serve["think_ms"] > 0  # the think floor includes its pass
+    assert min(serve["floor_think_inline_p50_ms"], serve["floor_think_sync_server_p50_ms"]) > serve["think_ms"]
     assert serve["grpc_raw_client_p50_ms"] > serve["floor_p50_ms"]  # raw Act bytes still run the model
     assert serve["backend"] == "auto" and serve["breakdown_p50_ms"]["compute"] > 0
     assert set(serve["breakdown_p50_ms"]) == {"queue_wait", "compute", "server_other", "outside_server"}

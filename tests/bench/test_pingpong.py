@@ -19,6 +19,23 @@ def test_think_server_answers_after_its_pass(tmp_path):
     assert len(times) == 3 and min(times) >= 0.02
 
 
+@pytest.mark.parametrize("flags", [(), ("--think-ms", "20")])
+def test_sync_server_answers_every_message_in_order_after_its_pass(tmp_path, flags):
+    with pingpong_server(tmp_path / "sps.json", 64, "--sync-server", *flags) as info:
+        times = asyncio.run(pingpong.aio_round_trips(f"127.0.0.1:{info['port']}", b"x" * 100, 3))
+        sync = pingpong.sync_round_trips(f"127.0.0.1:{info['port']}", b"x" * 100, 2)
+    assert len(times) == 3 and len(sync) == 2
+    if flags:
+        assert min(times + sync) >= 0.02
+
+
+def test_sync_server_refuses_flags_of_the_other_servers(capsys):
+    for flags in (["--think-inline"], ["--zenoh-listen", "tcp/127.0.0.1:0"]):
+        with pytest.raises(SystemExit) as e:
+            pingpong.main(["--reply-bytes", "1", "--sync-server", *flags])
+        assert e.value.code == 2 and "drop --zenoh-listen and --think-inline" in capsys.readouterr().err
+
+
 def test_negative_think_time_is_refused(capsys):
     with pytest.raises(SystemExit) as e:
         pingpong.main(["--reply-bytes", "1", "--think-ms", "-1"])
