@@ -13,6 +13,8 @@ import torch
 
 from flowpolicy.user_errors import fail
 
+from .harness import ServerStartError
+
 
 def _write(result: dict, path: str | None) -> None:
     text = json.dumps(result, indent=2, sort_keys=True)
@@ -74,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--points", type=int, default=512)
     sv.add_argument("--server-threads", type=int, default=2)
     sv.add_argument("--requests", type=int, default=300)
+    sv.add_argument("--serve-flags", default="", help="more fp-serve flags for every fp-serve it starts, one string "
+                    "(e.g. \"--gil-switch-ms 5\")")
     sv.add_argument("--json")
 
     tp = sub.add_parser("throughput", help="served actions/s vs concurrent streams, batching on/off")
@@ -171,6 +175,8 @@ def run_all(quick: bool, preset: str | None, plot: str | None, threads: int = 2)
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
+    except ServerStartError as e:
+        return fail("fp-bench", str(e))
     except BrokenPipeError:
         # the reader went away (`fp-bench probe --list | head`): stop quietly; point stdout at devnull so
         # that the interpreter's final flush does not raise again
@@ -212,7 +218,8 @@ def _main(argv: list[str] | None) -> int:
                               candidates=args.candidates)
     elif args.cmd == "serve":
         from . import serving
-        result = serving.serve(args.preset, args.points, args.server_threads, args.requests)
+        result = serving.serve(args.preset, args.points, args.server_threads, args.requests,
+                               server_args=tuple(shlex.split(args.serve_flags)))
     elif args.cmd == "throughput":
         from . import throughput
         result = throughput.run(args.preset, args.points, args.server_threads,

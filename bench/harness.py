@@ -35,6 +35,10 @@ def random_model(tmp: Path, preset: str, n_points: int, n_obs: int = 64) -> tupl
     return make_random_checkpoint(tmp / "bench.pt", preset, n_points), obs
 
 
+class ServerStartError(RuntimeError):
+    """A benchmark's server child exited before it was ready (e.g. an fp-serve flag it does not know)."""
+
+
 @contextmanager
 def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float = 120.0):
     """A server child process; yields its ready-file JSON plus the child's "pid"; SIGTERM and wait on exit."""
@@ -44,9 +48,10 @@ def process(cmd: list[str], ready: Path, env: dict | None = None, timeout: float
         deadline = time.monotonic() + timeout
         while not ready.exists():
             if p.poll() is not None:
-                raise RuntimeError(f"{cmd[2]} exited {p.returncode}: {p.stderr.read().strip()}")
+                last = (p.stderr.read().strip().splitlines() or ["(no output)"])[-1]
+                raise ServerStartError(f"{cmd[2]} exited {p.returncode} before it was ready: {last}")
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{cmd[2]} not ready after {timeout}s")
+                raise ServerStartError(f"{cmd[2]} not ready after {timeout}s")
             time.sleep(0.05)
         yield {**json.loads(ready.read_text()), "pid": p.pid}
     finally:

@@ -159,7 +159,7 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
             mports[m] = info["metrics_port"]
         # Latency only: batching on, and a lone request at an idle model computed on the event loop.
         info = stack.enter_context(fp_serve(ckpt, tmp / "inline.json", threads, "--backend", backend,
-                                            "--inline-max-ms", "1000"))
+                                            "--inline-max-ms", "1000", *server_args))
         inline_addr = f"127.0.0.1:{info['port']}"
         pp_addr = f"127.0.0.1:{pp['port']}"
         local = InProcess(ckpt, threads, backend)
@@ -239,15 +239,17 @@ def print_report(r: dict) -> None:
                   f"{t.get('p50_ms', float('nan')):>9.2f}{t.get('p99_ms', float('nan')):>9.2f}")
 
 
-def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3) -> dict:
+def serve(preset: str = "paper", n_points: int = 512, threads: int = 2, requests: int = 300, rounds: int = 3,
+          server_args: tuple[str, ...] = ()) -> dict:
     """fp-bench serve: Act over gRPC vs the same call in-process vs a bare gRPC ping-pong of the same
-    payload (asyncio clients), and where a gRPC call's time goes."""
+    payload (asyncio clients), and where a gRPC call's time goes. server_args: more flags for every fp-serve."""
     with torch_threads(threads):  # the in-process reference runs with the servers' thread count
-        r = run(preset, n_points, threads, requests, 1.0, [], rounds)
+        r = run(preset, n_points, threads, requests, 1.0, [], rounds, server_args=server_args)
     lat = r["latency"]
     inproc, grpc, floor, think = lat["in_process"], lat["grpc_act_aio"], lat["pingpong_aio"], lat["pingpong_think_aio"]
     return {
-        "preset": preset, "n_points": n_points, "torch_threads": threads, "request_bytes": r["request_bytes"],
+        "preset": preset, "n_points": n_points, "torch_threads": threads, "server_args": list(server_args),
+        "request_bytes": r["request_bytes"],
         "inproc_p50_ms": inproc["p50_ms"], "inproc_p99_ms": inproc["p99_ms"],
         "grpc_p50_ms": grpc["p50_ms"], "grpc_p99_ms": grpc["p99_ms"],
         "grpc_sync_p50_ms": lat["grpc_act_sync"]["p50_ms"], "grpc_sync_p99_ms": lat["grpc_act_sync"]["p99_ms"],

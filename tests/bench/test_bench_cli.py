@@ -120,6 +120,19 @@ def test_all_quick_writes_every_figure(tmp_path):
     assert r["train"]["runs"][0]["steps_per_s"] > 0
 
 
+def test_serve_passes_its_serve_flags_to_every_fp_serve(tmp_path, capsys):
+    out = tmp_path / "serve.json"
+    assert cli.main(["serve", "--preset", "tiny", "--points", "32", "--requests", "6",
+                     "--serve-flags", "--gil-switch-ms 5", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["server_args"] == ["--gil-switch-ms", "5"] and r["grpc_p50_ms"] > r["floor_p50_ms"] > 0
+    capsys.readouterr()
+    assert cli.main(["serve", "--preset", "tiny", "--points", "32", "--requests", "6",
+                     "--serve-flags=--no-such-flag"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unrecognized arguments: --no-such-flag" in err[0]
+
+
 def test_a_reader_that_goes_away_ends_the_command_without_a_traceback():
     """`fp-bench probe --list | head`: the write into a closed pipe raises BrokenPipeError."""
     import subprocess
