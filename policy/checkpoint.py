@@ -30,7 +30,8 @@ FORMAT = "flowpolicy"
 FORMAT_VERSION = 1
 
 # Upper bounds on the sizes a header may declare that no stored tensor's shape confirms (the point
-# encoder works on any point count, the U-Net on any horizon, DDIM builds its schedule from a count).
+# encoder works on any point count, the U-Net on any horizon its levels divide, DDIM builds its schedule
+# from a count).
 # Far above any real policy (DP3 uses 512-4096 points, 2 frames, horizons of 4-16), low enough that the
 # buffers and activations a server preallocates for them stay bounded.
 LIMITS = {

@@ -11,7 +11,8 @@ import torch
 from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
-from .config import DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, make_config
+from .config import (DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, PolicySpec,
+                     make_config)
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
 from .train import FP_TRAIN_PRECISIONS, TrainConfig, split_episodes, train
@@ -59,6 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how far a consistency pair's later time t + delta_t may reach (flowpolicy only): the end "
                         "of the flow (default, the reference code's) or the end of t's own segment (the paper's "
                         "text), where the pair then meets the segment's end point")
+    s = p.add_argument_group("observation history and action chunk (the reference's: 2, 4, 4)")
+    s.add_argument("--n-obs-steps", type=int, default=PolicySpec.n_obs_steps,
+                   help="observations the policy conditions on, the newest last (default %(default)s)")
+    s.add_argument("--horizon", type=int, default=PolicySpec.horizon,
+                   help="actions the network predicts per call; a multiple of 2^(U-Net levels - 1) (default %(default)s)")
+    s.add_argument("--n-action-steps", type=int, default=PolicySpec.n_action_steps,
+                   help="actions executed per call, from index n_obs_steps - 1 of the prediction, clipped to the "
+                        "horizon (default %(default)s: 3 with the other two defaults)")
     p.add_argument("--prediction", default=ConsistencyConfig.prediction, choices=PREDICTIONS,
                    help="what the network outputs (flowpolicy only): the velocity (reference) or the clean "
                         "action chunk, from which the velocity is derived")
@@ -106,7 +115,8 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
-                             pair_limit=args.pair_limit)
+                             pair_limit=args.pair_limit, horizon=args.horizon, n_obs_steps=args.n_obs_steps,
+                             n_action_steps=args.n_action_steps)
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps

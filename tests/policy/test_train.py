@@ -107,6 +107,25 @@ def test_fp_train_flow_options_reach_the_checkpoint(toy, tmp_path, capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
+def test_fp_train_history_and_chunk_reach_the_checkpoint(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--batch-size", "8", "--n-obs-steps", "3", "--horizon", "6", "--n-action-steps", "3",
+                           "--n-points", "16", "--no-progress"]) == 0
+    ck = load_checkpoint(out)
+    assert (ck.spec.n_obs_steps, ck.spec.horizon, ck.spec.n_action_steps, ck.spec.executed_steps) == (3, 6, 3, 3)
+    with torch.inference_mode():
+        a = ck.policy.predict_action(torch.randn(2, 3, 16, 3), torch.randn(2, 3, 9))
+    assert a.shape == (2, 3, 4) and torch.isfinite(a).all()
+    for flags, message in ((["--horizon", "5"], "horizon 5 must be a multiple of 2"),
+                           (["--n-obs-steps", "5"], "n_obs_steps (5) must be <= horizon (4)"),
+                           (["--n-action-steps", "0"], "n_action_steps must be a positive integer")):
+        assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--preset", "tiny",
+                               "--steps", "2", *flags]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "n.pt").exists()
+
+
 def _weights(path):
     return load_checkpoint(path).policy.state_dict()
 
