@@ -23,7 +23,7 @@ from pathlib import Path
 from flowpolicy.server.app import PolicyServer, ServeError, ServeOptions, is_loopback
 from flowpolicy.server.auth import TokenFileError, read_tokens
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES
-from flowpolicy.server.engine import WHEN_FULL, BatchingOptions
+from flowpolicy.server.engine import BatchingOptions
 from flowpolicy.policy.precision_gate import DEFAULT_TOLERANCE
 from flowpolicy.server.models import BACKENDS
 from flowpolicy.server.registry import MODEL_NAME
@@ -100,10 +100,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="longest wait for a batch to fill under load (a lone request at idle goes at once)")
     p.add_argument("--max-queue", type=_positive_int, default=256,
                    help="queued requests per model before RESOURCE_EXHAUSTED")
-    p.add_argument("--when-full", choices=WHEN_FULL, default="refuse",
-                   help="a gRPC request that finds its queue full: refuse it at once with RESOURCE_EXHAUSTED "
-                        "(default), or wait for room, reading nothing more from its stream meanwhile (gRPC's flow "
-                        "control then slows the client); its budget still counts from arrival")
     p.add_argument("--inline-max-ms", type=_non_negative_float, default=0.0,
                    help="a lone request at an idle model runs on the event loop, without a thread hand-off, "
                         "when a pass of one takes at most this long (0 = always on the batcher thread)")
@@ -270,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             host=args.host, port=args.port, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
             max_request_bytes=args.max_request_bytes,
             batching=BatchingOptions(args.max_batch_size, args.max_delay_ms / 1e3, args.max_queue,
-                                     args.inline_max_ms / 1e3, args.when_full),
+                                     args.inline_max_ms / 1e3),
             grace=args.grace, tls_cert=args.tls_cert, tls_key=args.tls_key, tls_client_ca=args.tls_client_ca,
             auth_tokens=tokens, max_connection_age_s=args.max_connection_age_s,
             zenoh_listen=tuple(args.zenoh_listen), zenoh_connect=tuple(args.zenoh_connect),

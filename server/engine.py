@@ -14,11 +14,6 @@ in one `call_soon_threadsafe`, where the batch's futures are resolved together. 
 deadline has a loop timer that answers it DEADLINE_EXCEEDED at that deadline and takes it out of its
 batcher's queue.
 
-A full queue refuses a request with `QueueFull` (RESOURCE_EXHAUSTED). A transport may instead wait for
-room (`await engine.room(error)`, fp-serve --when-full wait) and enqueue the request again: waiters are
-woken in arrival order as the queue drains, and one whose budget runs out while it waits is answered
-DEADLINE_EXCEEDED at its deadline.
-
 Each stream's episodes (server/episodes.py) hold one model version each from start to end
 (server/registry.py), so a new version serves new episodes only; with a recorder, each episode is
 recorded (server/recorder.py).
@@ -32,7 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
@@ -49,9 +43,6 @@ from flowpolicy.server.tickets import Ticket
 from flowpolicy.v1.spec import ModelSpec
 
 
-WHEN_FULL = ("refuse", "wait")  # BatchingOptions.when_full
-
-
 @dataclass(frozen=True)
 class BatchingOptions:
     max_batch_size: int = 32
@@ -60,22 +51,6 @@ class BatchingOptions:
     # A lone request at an idle worker runs on the event loop itself when a pass of one takes at most
     # this (docs/serving.md, "Hot path"); 0 = always through the worker thread.
     inline_max_s: float = 0.0
-    # What a stream transport does with a request that finds its queue full: "refuse" it at once
-    # (RESOURCE_EXHAUSTED) or "wait" for room, reading nothing more from that stream meanwhile.
-    when_full: str = "refuse"
-
-    def __post_init__(self) -> None:
-        if self.when_full not in WHEN_FULL:
-            raise ValueError(f"when_full must be one of {', '.join(WHEN_FULL)}, got {self.when_full!r}")
-
-
-class QueueFull(ResourceExhausted):
-    """A request refused because its model version's queue is full, with what a transport needs to wait
-    for room instead (`Engine.room`): the batcher, and the request's arrival and deadline."""
-
-    def __init__(self, message: str, model: str, batcher: DynamicBatcher, received: float, deadline: float | None):
-        super().__init__(message)
-        self.model, self.batcher, self.received, self.deadline = model, batcher, received, deadline
 
 
 class _Request:
@@ -103,7 +78,6 @@ class Engine:
         self._idle = asyncio.Event()
         self._idle.set()
         self.draining = False
-        self._waiters: dict[DynamicBatcher, deque[asyncio.Future]] = {}  # requests waiting for queue room
 
     def _make_batcher(self, m: ServedModel) -> DynamicBatcher:
         o = self.options
@@ -121,13 +95,8 @@ class Engine:
         self.registry.start()
 
     def begin_drain(self) -> None:
-        """Refuse new requests (UNAVAILABLE), those waiting for queue room too; in-flight ones still complete."""
+        """Refuse new requests (UNAVAILABLE); in-flight ones still complete."""
         self.draining = True
-        for waiters in self._waiters.values():
-            for fut in waiters:
-                if not fut.done():
-                    fut.set_exception(Unavailable("server is shutting down; reconnect to another replica"))
-        self._waiters.clear()
 
     async def wait_idle(self, timeout: float | None) -> bool:
         """Wait until no request is in flight; False if `timeout` passed first."""
@@ -179,9 +148,6 @@ class Engine:
     def _retired(self, v: Version) -> None:
         if self.metrics:
             self.metrics.drop_model_info(v.model.description)
-        for fut in self._waiters.pop(v.batcher, ()):  # they enqueue again, on the version serving now
-            if not fut.done():
-                fut.set_result(None)
 
     # ---- streams and episodes ----------------------------------------------------------------
     def open_stream(self) -> int:
@@ -225,12 +191,9 @@ class Engine:
                  or (inp.version is not None and inp.version != ep.version.version))
         v = self.registry.choose(name, inp.version) if reset else ep.version
         batcher = v.batcher
-        if inp.timeout_s is not None:
-            req_deadline = received + inp.timeout_s
-            deadline = req_deadline if deadline is None else min(deadline, req_deadline)
         if batcher.depth >= batcher.max_queue:  # checked before touching the history (see module doc)
-            raise QueueFull(f"model {name}: queue full ({batcher.max_queue} requests waiting); retry later",
-                            name, batcher, received, deadline)
+            raise ResourceExhausted(f"model {name}: queue full ({batcher.max_queue} requests waiting); "
+                                    "retry later")
         if reset:
             ep = self.episodes.start(sid, name, v)
         ep.history.push(inp.points, inp.agent_pos)
@@ -241,6 +204,9 @@ class Engine:
                 request_id=inp.request_id, model=name, version=v.version,
                 actions=np.zeros((0, v.model.spec.action_dim), np.float32), queue_wait_s=0.0, compute_s=0.0,
                 server_s=time.monotonic() - received, batch_size=0, history_reset=reset, observe_only=True)
+        if inp.timeout_s is not None:
+            req_deadline = received + inp.timeout_s
+            deadline = req_deadline if deadline is None else min(deadline, req_deadline)
         points, agent_pos = ep.history.frames()  # the read-only frames themselves; the worker copies them once
         payload = Payload(points, agent_pos, inp.noise_seed)
         done = batcher.run_inline(payload)  # idle worker, short pass: no thread hand-off at all
@@ -270,44 +236,6 @@ class Engine:
             self.abandon(ticket)
             raise
 
-    async def room(self, full: QueueFull, *, front: bool = False) -> None:
-        """Wait until the queue that refused a request with `full` may have room for it, then return: the
-        caller enqueues the request again (and waits again, `front=True`, if another took the slot). Waiters
-        are woken in arrival order. Raises DeadlineExceeded at the request's deadline, Unavailable on drain."""
-        if self.draining:
-            raise Unavailable("server is shutting down; reconnect to another replica")
-        loop = self._loop or self._bind_loop()
-        fut = loop.create_future()
-        waiters = self._waiters.setdefault(full.batcher, deque())
-        waiters.appendleft(fut) if front else waiters.append(fut)
-        timer = loop.call_at(full.deadline, self._give_up, fut, full) if full.deadline is not None else None
-        try:
-            await fut
-        finally:
-            if timer is not None:
-                timer.cancel()
-
-    @staticmethod
-    def _give_up(fut: asyncio.Future, full: QueueFull) -> None:
-        if not fut.done():
-            waited_ms = (time.monotonic() - full.received) * 1e3
-            fut.set_exception(DeadlineExceeded(
-                f"model {full.model}: no room in its queue within the deadline ({waited_ms:.0f} ms after arrival)"))
-
-    def _wake(self, batcher: DynamicBatcher) -> None:
-        """Wake as many of the requests waiting for `batcher`'s queue as it has room for, oldest first."""
-        waiters = self._waiters.get(batcher)
-        if not waiters:
-            return
-        room = batcher.max_queue - batcher.depth
-        while waiters and room > 0:
-            fut = waiters.popleft()
-            if not fut.done():  # done: it gave up at its deadline, or its stream is gone
-                fut.set_result(None)
-                room -= 1
-        if not waiters:
-            del self._waiters[batcher]
-
     def abandon(self, ticket: Ticket) -> None:
         """Nobody waits for this request any more (its stream is gone): a queued one leaves the queue
         and its capacity count now and is never computed."""
@@ -315,7 +243,6 @@ class Engine:
         if not ticket.future.done():
             ticket.future.cancel()
         self._finish(ticket)
-        self._wake(ticket.context.batcher)
 
     # ---- event-loop side of the batchers ------------------------------------------------------
     def _bind_loop(self) -> asyncio.AbstractEventLoop:
@@ -345,8 +272,6 @@ class Engine:
                         queue_wait_s=info.queue_wait_s, compute_s=info.compute_s, server_s=now - c.received,
                         batch_size=info.batch_size, history_reset=c.history_reset)))
             self._finish(t)
-        if tickets:
-            self._wake(tickets[0].context.batcher)
 
     def _expire(self, ticket: Ticket) -> None:
         """Event loop, at the ticket's deadline: answer DEADLINE_EXCEEDED now; a queued request leaves
@@ -360,7 +285,6 @@ class Engine:
         ticket.future.set_exception(DeadlineExceeded(
             f"model {c.model}: no result within the deadline ({waited_ms:.0f} ms after arrival)"))
         self._finish(ticket)
-        self._wake(c.batcher)
 
     def _finish(self, ticket: Ticket) -> None:
         """Once per ticket, however it ended: stop its timer, count it out of the in-flight total."""

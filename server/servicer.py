@@ -6,11 +6,6 @@ of its own per request, and the handler answers them strictly in request order. 
 request id and a status; a failed request never ends the stream. Unexpected exceptions are
 logged here with their traceback and reach the client as INTERNAL with one short line.
 
-With `--when-full wait` (BatchingOptions.when_full), a request that finds its model's queue full is not
-refused: the stream's reader holds it until the queue has room (Engine.room) and reads nothing more from
-that stream meanwhile, so gRPC's flow control slows the client instead of a stream of refusals keeping the
-event loop busy. A request whose budget runs out while it waits is answered DEADLINE_EXCEEDED then.
-
 Message size: the transport accepts messages up to `transport_limit(max_request_bytes)`, above the
 served limit, so that a request over `max_request_bytes` still arrives as a message and is answered
 INVALID_ARGUMENT on its stream (which goes on serving) instead of gRPC ending the whole stream. The
@@ -30,7 +25,7 @@ from google.protobuf.message import DecodeError
 from flowpolicy.server.tickets import Ticket
 from flowpolicy.server import codec
 from flowpolicy.server.codec import DEFAULT_MAX_REQUEST_BYTES, INTERNAL_MESSAGE
-from flowpolicy.server.engine import Engine, QueueFull
+from flowpolicy.server.engine import Engine
 from flowpolicy.server.errors import ServingError
 from flowpolicy.server.metrics import ServerMetrics
 from flowpolicy.server.requests import ActResult, model_label
@@ -44,15 +39,6 @@ GRPC_MAX_MESSAGE = 2**31 - 1                   # gRPC's message lengths are int3
 PIPELINE_DEPTH = 64  # requests one stream may have in flight before the server stops reading it
 _END = object()      # the client half-closed (or the read failed)
 _DRAIN = object()    # the server is shutting down
-
-
-class _Waiting:
-    """A decoded request that found its model's queue full, waiting for room (--when-full wait)."""
-
-    __slots__ = ("inp", "full")
-
-    def __init__(self, inp, full: QueueFull):
-        self.inp, self.full = inp, full
 
 
 class _Abort:
@@ -113,7 +99,6 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self.engine = engine
         self.metrics = metrics
         self.max_request_bytes = max_request_bytes
-        self.wait_when_full = engine.options.when_full == "wait"
         self._streams: set[asyncio.Queue] = set()
         if metrics:
             metrics.transport(TRANSPORT)
@@ -193,10 +178,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                 remaining = context.time_remaining()
                 deadline = received + remaining if remaining is not None else None
                 await slots.acquire()
-                item, front = self._start(sid, msg, received, deadline), False
-                while type(item) is _Waiting:  # read nothing more from this stream until its request is queued
-                    item, front = await self._wait_for_room(sid, item, received, deadline, front), True
-                queue.put_nowait(item)
+                queue.put_nowait(self._start(sid, msg, received, deadline))
         except asyncio.CancelledError:
             raise
         except DecodeError:  # bytes that are no ActRequest: there is no request id to answer
@@ -218,42 +200,17 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                                f"--max-request-bytes), got {msg.nbytes} bytes")
         try:
             inp = codec.decode_act_request(msg, self.engine.obs_specs)
+            r = self.engine.enqueue(sid, inp, received=received, deadline=deadline)
         except ServingError as e:
             return self._error(msg.request_id[:128], self._model_label(msg.model), e.code, e.message)
         except Exception:
             log.exception("stream %d: request %r failed", sid, msg.request_id[:128])
             return self._error(msg.request_id[:128], self._model_label(msg.model), "INTERNAL", INTERNAL_MESSAGE)
-        return self._enqueue(sid, inp, received, deadline)
-
-    def _enqueue(self, sid: int, inp, received: float, deadline: float | None) -> pb.ActResponse | Ticket | _Waiting:
-        """A decoded request into the engine -> its answer if already decided, its ticket, or (--when-full
-        wait, queue full) a _Waiting."""
-        try:
-            r = self.engine.enqueue(sid, inp, received=received, deadline=deadline)
-        except QueueFull as e:
-            if self.wait_when_full:
-                return _Waiting(inp, e)
-            return self._error(inp.request_id, self._model_label(inp.model), e.code, e.message)
-        except ServingError as e:
-            return self._error(inp.request_id, self._model_label(inp.model), e.code, e.message)
-        except Exception:
-            log.exception("stream %d: request %r failed", sid, inp.request_id)
-            return self._error(inp.request_id, self._model_label(inp.model), "INTERNAL", INTERNAL_MESSAGE)
         if isinstance(r, ActResult):  # observe-only or computed inline: answered at once
             if self.metrics:
                 self.metrics.observe_request(r.model, TRANSPORT, "OK", r.latency_s)
             return codec.ok_response(r)
         return r
-
-    async def _wait_for_room(self, sid: int, w: _Waiting, received: float, deadline: float | None,
-                             front: bool) -> pb.ActResponse | Ticket | _Waiting:
-        """Wait until w's queue has room, then enqueue it again; its DEADLINE_EXCEEDED (budget spent while
-        waiting) or UNAVAILABLE (drain) as its answer."""
-        try:
-            await self.engine.room(w.full, front=front)
-        except ServingError as e:
-            return self._error(w.inp.request_id, self._model_label(w.inp.model), e.code, e.message, received)
-        return self._enqueue(sid, w.inp, received, deadline)
 
     async def _response(self, item: pb.ActResponse | Ticket) -> pb.ActResponse:
         """A queued request's answer, once its ticket's future is decided; never raises for its fault."""

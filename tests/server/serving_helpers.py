@@ -39,11 +39,10 @@ class GatedModel(ServedModel):
 
 
 def start_server(models, *, max_batch_size=32, max_delay_ms=2.0, max_queue=256, grace=5.0, loader=None,
-                 loaded_from_dir=None, when_full="refuse", **kw) -> BackgroundServer:
+                 loaded_from_dir=None, **kw) -> BackgroundServer:
     models = models if isinstance(models, dict) else {m.name: m for m in models}
     opts = ServeOptions(port=0, metrics_port=0, grace=grace,
-                        batching=BatchingOptions(max_batch_size, max_delay_ms / 1e3, max_queue, when_full=when_full),
-                        **kw)
+                        batching=BatchingOptions(max_batch_size, max_delay_ms / 1e3, max_queue), **kw)
     return BackgroundServer(models, opts, loader=loader, loaded_from_dir=loaded_from_dir).start()
 
 

@@ -13,7 +13,7 @@ import pytest
 
 from flowpolicy.server.batcher import DynamicBatcher
 from flowpolicy.server.engine import BatchingOptions, Engine
-from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted, Unavailable
+from flowpolicy.server.errors import DeadlineExceeded, ResourceExhausted
 from flowpolicy.server.metrics import ServerMetrics
 from tests.server.serving_helpers import GatedModel, load_model, random_obs
 from tests.server.test_engine import inp
@@ -163,39 +163,3 @@ def test_a_cancelled_request_leaves_the_engine_queue_and_in_flight_count(tiny_ch
         await busy
         assert model.sizes == [1] and await engine.wait_idle(1.0)
     _run(scenario, model, max_batch_size=8, max_delay_s=0.0, max_queue=1)
-
-
-def test_waiters_for_queue_room_are_woken_oldest_first_and_drain_ends_them(tiny_checkpoint):
-    """Engine.room (fp-serve --when-full wait): a refused request waits for room instead; the oldest
-    waiter gets the first free slot, a cancelled waiter takes none, and a drain answers the rest."""
-    model = CountingGated(load_model(tiny_checkpoint))
-
-    async def scenario(engine):
-        rng = np.random.default_rng(3)
-        holder, *sids = (engine.open_stream() for _ in range(5))
-        busy = asyncio.ensure_future(engine.submit(holder, inp("busy", random_obs(rng))))
-        await asyncio.to_thread(model.entered.wait, 10)
-        queued = engine.enqueue(sids[0], inp("queued", random_obs(rng)))   # the one slot (max_queue 1)
-        fulls = []
-        for sid, rid in zip(sids[1:], ("first", "gone", "second")):
-            with pytest.raises(ResourceExhausted, match="queue full") as e:
-                engine.enqueue(sid, inp(rid, random_obs(rng)))
-            fulls.append(e.value)
-        waits = [asyncio.ensure_future(engine.room(f)) for f in fulls]
-        await asyncio.sleep(0)
-        waits[1].cancel()                                  # its stream went away while it waited
-        engine.abandon(queued)                             # a slot frees: the oldest live waiter gets it
-        await asyncio.wait_for(waits[0], 5)
-        assert not waits[2].done()
-        engine.begin_drain()
-        with pytest.raises(Unavailable, match="shutting down"):
-            await waits[2]
-        model.gate.set()
-        await busy
-        assert model.sizes == [1]                          # none of the waiters was computed
-    _run(scenario, model, max_batch_size=8, max_delay_s=0.0, max_queue=1, when_full="wait")
-
-
-def test_when_full_is_refuse_or_wait():
-    with pytest.raises(ValueError, match="when_full must be one of refuse, wait"):
-        BatchingOptions(when_full="drop")

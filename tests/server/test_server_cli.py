@@ -59,7 +59,7 @@ def test_lifecycle_flags_refuse_bad_values_in_one_line(tmp_path, tiny_checkpoint
 
 
 
-@pytest.mark.parametrize("flag, value", [("--gil-switch-ms", "0"), ("--gil-switch-ms", "x"), ("--when-full", "drop")])
+@pytest.mark.parametrize("flag, value", [("--gil-switch-ms", "0"), ("--gil-switch-ms", "x")])
 def test_batching_flags_refuse_bad_values(tiny_checkpoint, flag, value):
     p = fp_serve(["--ckpt", tiny_checkpoint, flag, value, "--port", "0"])
     _, err = p.communicate(timeout=60)

@@ -82,41 +82,6 @@ def test_full_queue_answers_resource_exhausted_in_stream(gated):
         srv.stop(grace=1)
 
 
-def test_when_full_wait_holds_the_stream_instead_of_refusing(gated):
-    srv = start_server([gated], max_batch_size=1, max_queue=2, when_full="wait")
-    try:
-        obs = random_obs(np.random.default_rng(0))
-        s, other = Stream(srv.address), Stream(srv.address)
-        s.send(act_request("a0", *obs))
-        assert gated.entered.wait(10)          # a0 is being computed (held at the gate)
-        for i in range(1, 6):                  # a1, a2 fill the queue; a3 waits for room, a4 and a5 are not read
-            s.send(act_request(f"a{i}", *obs))
-        depth = lambda: srv.server.engine.batchers["door-open"].depth
-        wait_until(lambda: depth() == 2, what="two queued requests")
-        other.send(act_request("short", *obs, timeout_ms=300))  # waits behind a3, its budget runs out first
-        wait_until(lambda: len(other.responses) == 1, what="the short request's answer")
-        short = other.responses[0]
-        assert short.status.code == grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
-        assert "no room in its queue within the deadline" in short.status.message
-        assert 300 <= short.timings.server_ms < 300 + 250   # at its deadline, the worker still busy
-        assert s.responses == [] and depth() == 2
-        gated.gate.set()
-        wait_until(lambda: len(s.responses) == 6, what="six responses")
-        assert [r.request_id for r in s.responses] == [f"a{i}" for i in range(6)]
-        assert all(r.status.code == grpc.StatusCode.OK.value[0] for r in s.responses)
-        refused = metric_value(scrape(srv.metrics_port), "flowpolicy_requests_total", model="door-open",
-                               code="RESOURCE_EXHAUSTED")
-        assert not refused   # nothing was refused
-        other.send(act_request("later", *obs))
-        wait_until(lambda: len(other.responses) == 2, what="the other stream to go on")
-        assert other.responses[1].status.code == grpc.StatusCode.OK.value[0]
-        s.close()
-        other.close()
-    finally:
-        gated.gate.set()
-        srv.stop(grace=1)
-
-
 def test_request_past_its_deadline_is_not_computed(gated):
     srv = start_server([gated], max_batch_size=1)
     try:
