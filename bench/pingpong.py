@@ -28,6 +28,7 @@ import queue
 import signal
 import threading
 import time
+from concurrent import futures
 
 import grpc
 
@@ -118,7 +119,6 @@ async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None, 
 def serve_sync(host: str, port: int, reply_bytes: int, ready_file: str | None, think_ms: float = 0.0) -> None:
     """gRPC's blocking server: each stream's messages are answered on the pool thread that serves the
     stream, after compute_for(think_ms) on that same thread."""
-    from concurrent import futures
     reply = b"\x01" * reply_bytes
 
     def exchange(request_iterator, context):

@@ -186,9 +186,8 @@ def run(preset: str, n_points: int, threads: int, n_latency: int, duration_s: fl
         parts: dict[str, list[float]] = {}
         samples: dict[str, list[float]] = {k: [] for k in
                                            ("in_process", "grpc_act_sync", "grpc_act_aio", "pingpong_sync", "pingpong_aio",
-                                            "pingpong_think_aio", "pingpong_think_inline_aio", "pingpong_think_sync_server_aio",
-                                            "grpc_act_aio_inline",
-                                            "grpc_act_raw_aio")}
+                                            "pingpong_think_aio", "pingpong_think_inline_aio",
+                                            "pingpong_think_sync_server_aio", "grpc_act_aio_inline", "grpc_act_raw_aio")}
         for _ in range(rounds):
             samples["in_process"] += local.round_trips(per_round)
             samples["grpc_act_sync"] += act_latency_sync(session, obs, per_round, parts)

@@ -169,8 +169,9 @@ class PolicyConfig:
         # each U-Net level halves the action sequence and the way up doubles it back: lengths must stay whole
         stride = 2 ** (len(self.network.down_dims) - 1)
         if self.spec.horizon % stride:
+            nearest = stride * max(1, round(self.spec.horizon / stride))
             raise ValueError(f"horizon {self.spec.horizon} must be a multiple of {stride} for this network's "
-                             f"{len(self.network.down_dims)} U-Net levels (e.g. {stride * max(1, round(self.spec.horizon / stride))})")
+                             f"{len(self.network.down_dims)} U-Net levels (e.g. {nearest})")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

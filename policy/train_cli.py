@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--n-obs-steps", type=int, default=PolicySpec.n_obs_steps,
                    help="observations the policy conditions on, the newest last (default %(default)s)")
     s.add_argument("--horizon", type=int, default=PolicySpec.horizon,
-                   help="actions the network predicts per call; a multiple of 2^(U-Net levels - 1) (default %(default)s)")
+                   help="actions the network predicts per call; a multiple of 2^(U-Net levels - 1) "
+                        "(default %(default)s)")
     s.add_argument("--n-action-steps", type=int, default=PolicySpec.n_action_steps,
                    help="actions executed per call, from index n_obs_steps - 1 of the prediction, clipped to the "
                         "horizon (default %(default)s: 3 with the other two defaults)")
