@@ -62,6 +62,12 @@ def _ready(ready_file: str | None, info: dict) -> None:
 
 
 # ---- gRPC ------------------------------------------------------------------------------------------
+def _exchange_handler(exchange):
+    """METHOD served by `exchange` (a stream-stream handler, sync or async), bytes in and out."""
+    return grpc.method_handlers_generic_handler("flowpolicy.bench.PingPong", {
+        "Exchange": grpc.stream_stream_rpc_method_handler(exchange, _identity, _identity)})
+
+
 _WORK = b"\x00" * 65536  # hashlib releases the GIL while it hashes buffers of this size
 
 
@@ -103,9 +109,7 @@ async def serve(host: str, port: int, reply_bytes: int, ready_file: str | None, 
             yield reply
 
     server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
-    handler = grpc.method_handlers_generic_handler("flowpolicy.bench.PingPong", {
-        "Exchange": grpc.stream_stream_rpc_method_handler(exchange, _identity, _identity)})
-    server.add_generic_rpc_handlers((handler,))
+    server.add_generic_rpc_handlers((_exchange_handler(exchange),))
     bound = server.add_insecure_port(f"{host}:{port}")
     await server.start()
     _ready(ready_file, {"port": bound})
@@ -128,9 +132,7 @@ def serve_sync(host: str, port: int, reply_bytes: int, ready_file: str | None, t
             yield reply
 
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=16), options=[("grpc.so_reuseport", 0)])
-    handler = grpc.method_handlers_generic_handler("flowpolicy.bench.PingPong", {
-        "Exchange": grpc.stream_stream_rpc_method_handler(exchange, _identity, _identity)})
-    server.add_generic_rpc_handlers((handler,))
+    server.add_generic_rpc_handlers((_exchange_handler(exchange),))
     bound = server.add_insecure_port(f"{host}:{port}")
     server.start()
     _ready(ready_file, {"port": bound})
