@@ -20,7 +20,8 @@ recorded (server/recorder.py).
 
 History rule: a request refused before it is queued (bad input, unknown model, queue full,
 shutting down) leaves the stream's history untouched; a queued request counts as seen even if
-it then expires (DEADLINE_EXCEEDED).
+it then expires (DEADLINE_EXCEEDED). An observe-only frame is never queued, so a full queue does
+not refuse it: a client that keeps observing while the server is overloaded loses no frames.
 """
 
 from __future__ import annotations
@@ -191,7 +192,8 @@ class Engine:
                  or (inp.version is not None and inp.version != ep.version.version))
         v = self.registry.choose(name, inp.version) if reset else ep.version
         batcher = v.batcher
-        if batcher.depth >= batcher.max_queue:  # checked before touching the history (see module doc)
+        # checked before touching the history (see module doc); an observe-only frame takes no queue slot
+        if not inp.observe_only and batcher.depth >= batcher.max_queue:
             raise ResourceExhausted(f"model {name}: queue full ({batcher.max_queue} requests waiting); "
                                     "retry later")
         if reset:

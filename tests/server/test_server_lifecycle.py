@@ -82,6 +82,32 @@ def test_full_queue_answers_resource_exhausted_in_stream(gated):
         srv.stop(grace=1)
 
 
+def test_full_queue_still_takes_observe_only_frames(gated):
+    srv = start_server([gated], max_batch_size=1, max_queue=1)
+    try:
+        obs = random_obs(np.random.default_rng(0))
+        s = Stream(srv.address)
+        s.send(act_request("a0", *obs))
+        assert gated.entered.wait(10)          # a0 is being computed (held at the gate)
+        s.send(act_request("a1", *obs))        # fills the one-request queue
+        wait_until(lambda: srv.server.engine.batchers["door-open"].depth == 1, what="one queued request")
+        s.send(act_request("o1", *obs, observe_only=True))  # needs no queue slot: taken
+        s.send(act_request("a2", *obs))        # needs one: refused
+        refused = lambda: metric_value(scrape(srv.metrics_port), "flowpolicy_requests_total",
+                                       model="door-open", code="RESOURCE_EXHAUSTED")
+        wait_until(lambda: refused() == 1, what="one refusal")
+        gated.gate.set()
+        wait_until(lambda: len(s.responses) == 4, what="four responses")
+        by_id = {r.request_id: r for r in s.responses}
+        assert [r.request_id for r in s.responses] == ["a0", "a1", "o1", "a2"]
+        assert by_id["o1"].status.code == 0 and by_id["o1"].timings.batch_size == 0
+        assert by_id["a2"].status.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
+        s.close()
+    finally:
+        gated.gate.set()
+        srv.stop(grace=1)
+
+
 def test_request_past_its_deadline_is_not_computed(gated):
     srv = start_server([gated], max_batch_size=1)
     try:
