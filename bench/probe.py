@@ -1,13 +1,15 @@
 """fp-bench probe: try one training setting on one task and score it on the validation layouts.
 
     fp-bench probe --task drawer-open --method flowpolicy --name b16 -- --batch-size 16 --steps 4000
+    fp-bench probe --task pick-place-wall --name demos20 --demos 20 -- --steps 4000 --precision bf16
 
 Settings are chosen on these probes, never on the evaluation episodes of the results table: the probe trains
-on the matrix's own dataset (the same 10 demos) with the matrix's settings, overridden by the fp-train
-arguments after `--`, then runs `fp-eval --layouts validation` (a layout stream disjoint from both the demo
-and the evaluation layouts). Each finished probe writes a small JSON under docs/results/probes/, which
-the results report lists, with commands that repeat it exactly (its `probe` command names every fp-train
-setting, not only the changed ones); a second call with the same name reuses the checkpoint and the evaluation.
+on the matrix's own dataset (the same 10 demos; another --demos or fp-train --n-points collects its own, the
+same layouts first) with the matrix's settings, overridden by the fp-train arguments after `--`, then runs
+`fp-eval --layouts validation` (a layout stream disjoint from both the demo and the evaluation layouts). Each
+finished probe writes a small JSON under docs/results/probes/, which the results report lists, with commands that
+repeat it exactly (its `probe` command names every fp-train setting, not only the changed ones); a second call
+with the same name reuses the checkpoint and the evaluation.
 Only development tasks are probed (DEV_TASKS in bench/results_matrix.py).
 """
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 
 from . import results_matrix
 from .results import Parser, project_commands, seeds
-from .results_report import load_probes, probe_table
+from .results_report import SPEC_FIELDS, load_probes, probe_table
 from .results_stages import (Commands, ResultsError, Run, Settings, collect_argv, ensure_evaluated, ensure_trained,
                              eval_argv, flow_settings, machine, parse_run, sha256, shell, success, train_argv,
                              training_history, write_json)
@@ -30,6 +32,12 @@ NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 # fp-train options that the probe's own options set: the rest of its fp-train argv, after `fp-bench probe --`, is
 # every setting of the probe, so that its recorded command repeats it even after the matrix's settings change
 OWN = ("--data", "--out", "--method", "--seed")
+
+
+def positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return int(text)
 
 
 def without(argv: list[str], options) -> list[str]:
@@ -61,16 +69,26 @@ def probe_argvs(run: Run, s: Settings, data: Path, ckpt: Path, out: Path, extra:
     return train, eval_argv(run, s, ckpt, out) + ["--layouts", "validation"]
 
 
-def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, docs: Path, extra: list[str],
-              commands: Commands, log=print) -> tuple[dict, Path]:
-    """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is).
-    A probe of another point count (`--n-points` in `extra`) than the matrix's dataset holds trains on demos
-    collected at that count (the same demo layouts and seed), in <data_work>/data/<task>-<n>pts.zarr."""
-    data, ckpt = data_work / "data" / f"{run.task}.zarr", work / name / run.task / f"{run.method}-s{run.seed}.pt"
+def probe_data(task: str, s: Settings, data_work: Path, extra: list[str], demos: int | None) -> tuple[Settings, Path]:
+    """-> (the probe's settings, its dataset): the matrix's <data_work>/data/<task>.zarr, or, for another point
+    count (`--n-points` in `extra`) or number of demos than it holds, demos collected for the probe with the same
+    demo seed (the same layouts first) in <task>-<n>pts.zarr, <task>-<d>demos.zarr or <task>-<n>pts-<d>demos.zarr."""
+    data = data_work / "data" / f"{task}.zarr"
     n_points = int(extra[extra.index("--n-points") + 1]) if "--n-points" in extra[:-1] else s.n_points
+    suffix = ""
     if n_points != (dataset_points(data) or s.n_points):
-        s = replace(s, n_points=n_points)
-        data = data_work / "data" / f"{run.task}-{n_points}pts.zarr"
+        s, suffix = replace(s, n_points=n_points), f"-{n_points}pts"
+    if demos is not None and demos != s.demos:
+        s, suffix = replace(s, demos=demos), f"{suffix}-{demos}demos"
+    return s, data.with_name(f"{task}{suffix}.zarr")
+
+
+def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, docs: Path, extra: list[str],
+              commands: Commands, log=print, demos: int | None = None) -> tuple[dict, Path]:
+    """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is),
+    on the dataset of `probe_data` (`demos`: training demos, default the matrix's)."""
+    ckpt = work / name / run.task / f"{run.method}-s{run.seed}.pt"
+    s, data = probe_data(run.task, s, data_work, extra, demos)
     out = ckpt.with_suffix(".validation.json")
     train, evaluate = probe_argvs(run, s, data, ckpt, out, extra)
     header = ensure_trained(run.task, s, data, ckpt, train, commands, log,
@@ -80,10 +98,12 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
         raise ResultsError(f"{out}: not an evaluation on the validation layouts; delete it to rerun")
     prov, tc, history = header["provenance"], header["provenance"]["train"], training_history(ckpt)
     probe = ["--task", run.task, "--method", run.method, "--seed", str(run.seed), "--name", name, "--data-work",
-             str(data_work), "--", *without(train, OWN)]
+             str(data_work), *(["--demos", str(s.demos)] if demos is not None else []), "--", *without(train, OWN)]
     rec = {"name": name, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"],
+           "demos": prov.get("train_episodes"),
            **flow_settings(header["config"]), "crop": (header.get("obs_meta") or {}).get("crop"),
+           **{k: header["config"]["spec"][k] for k in SPEC_FIELDS},
            "train_seconds": prov["train_seconds"], "precision": tc.get("precision", "fp32"),
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
@@ -106,6 +126,8 @@ def build_parser(data=results_matrix) -> Parser:
     p.add_argument("--method", choices=data.METHODS, default="flowpolicy")
     p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     p.add_argument("--name", help="probe name, e.g. b16-dt0.1 (letters, digits, . _ -)")
+    p.add_argument("--demos", type=positive, help="training demos (default: the matrix's; another number trains on "
+                                                  "demos collected for it, the matrix's layouts first)")
     p.add_argument("--episodes", type=int, default=20, help="validation episodes per seed (default 20)")
     p.add_argument("--val-seeds", type=seeds, default=(0, 1), help="validation environment seeds (default 0,1)")
     p.add_argument("--data-work", default="runs/results", help="the results matrix's work folder (datasets)")
@@ -134,7 +156,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run = parse_run(f"{args.task}/{args.method}/s{args.seed}", data)
             s = Settings(**{**data.SETTINGS, "episodes": args.episodes, "eval_seeds": args.val_seeds})
             rec, path = run_probe(run, s, args.name, Path(args.data_work), Path(args.work), Path(args.docs), extra,
-                                  commands or project_commands())
+                                  commands or project_commands(), demos=args.demos)
             v = rec["validation"]
             lines = [f"fp-bench probe: {rec['task']} {rec['method']} {rec['name']}: validation success "
                      f"{100 * v['success_mean']:.1f}% ({v['successes']}/{v['episodes']}) -> {path}"]

@@ -107,13 +107,31 @@ def runs_table(runs: dict, experts: dict, tasks: list[str]) -> list[str]:
                   for t in tasks if t in experts]
 
 
+SPEC_FIELDS = ("n_points", "n_obs_steps", "horizon", "n_action_steps")   # what each call sees and predicts
+
+
+def probe_spec(p: dict) -> dict:
+    """A probe's training demos, points per cloud, observation history, horizon and --n-action-steps: its
+    record's, or for a record written before it held them, what its recorded fp-collect and fp-train commands set
+    (fp-collect gathers the demos and one held-out episode)."""
+    import shlex
+    collect = shlex.split(p["commands"]["collect"])
+    demos = p.get("demos") or int(collect[collect.index("--episodes") + 1]) - 1
+    if all(k in p for k in SPEC_FIELDS):
+        return {"demos": demos, **{k: p[k] for k in SPEC_FIELDS}}
+    from flowpolicy.policy.train_cli import build_parser
+    args, _ = build_parser().parse_known_args(shlex.split(p["commands"]["train"])[1:])
+    return {"demos": demos, "n_points": args.n_points or int(collect[collect.index("--n-points") + 1]),
+            "n_obs_steps": args.n_obs_steps, "horizon": args.horizon, "n_action_steps": args.n_action_steps}
+
+
 def probe_table(probes: list[dict]) -> list[str]:
     """The recorded probes, by task; a FlowPolicy probe's delta_t cell names its other non-default settings."""
-    from flowpolicy.policy.config import ConsistencyConfig as ref
+    from flowpolicy.policy.config import ConsistencyConfig as ref, PolicySpec
     from flowpolicy.sim_worker.tasks import keeps_table
-    out = ["| task | method | probe | table in cloud | train seed | steps | batch | lr | delta_t | "
-           "validation success % (per env seed) | held-out action MSE (last) | training time |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| task | method | probe | table in cloud | demos / points / history / horizon / executed | train seed | steps | "
+           "batch | lr | delta_t | validation success % (per env seed) | held-out action MSE (last) | training time |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in sorted(probes, key=lambda p: (p["task"], p["method"], p["name"], p["train_seed"])):
         v, f = p["validation"], {k: p.get(k, getattr(ref, k)) for k in FLOW_FIELDS}
         said = {"target": f"target {f['target']}", "prediction": f"predicts the {f['prediction']}",
@@ -123,7 +141,11 @@ def probe_table(probes: list[dict]) -> list[str]:
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
         mse = "-" if p.get("final_val_mse") is None else f"{p['final_val_mse']:.4f}"
         table = "-" if not p.get("crop") else "yes" if keeps_table(p["crop"]) else "no"
-        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {table} | {p['train_seed']} | {p['steps']} | "
+        sp = probe_spec(p)
+        executed = PolicySpec(sp["n_points"], 1, 1, sp["horizon"], sp["n_obs_steps"], sp["n_action_steps"])
+        spec = f"{sp['demos']} / {sp['n_points']} / {sp['n_obs_steps']} / {sp['horizon']} / {executed.executed_steps}"
+        out.append(f"| {p['task']} | {p['method']} | {p['name']} | {table} | {spec} | {p['train_seed']} | "
+                   f"{p['steps']} | "
                    f"{p['batch_size']} | {p['lr']:g} | {flow if p['method'] == 'flowpolicy' else '-'} | "
                    f"{100 * v['success_mean']:.1f} ({seeds}; {v['successes']}/{v['episodes']}) | {mse} | "
                    f"{p['train_seconds'] / 60:.1f} min{', ' + p['precision'] if p.get('precision', 'fp32') != 'fp32' else ''} |")

@@ -94,7 +94,19 @@ def test_override_names_each_option_once_with_the_extra_value():
 def test_list_prints_the_recorded_probes(root, capsys):
     assert probe.main(["--list", "--docs", str(root / "docs")]) == 0
     out = capsys.readouterr().out
-    assert "| door-open | flowpolicy | tiny | no | 0 | 4 | 8 | 0.001 | 0.05 |" in out    # the table plane is cropped
+    # the table plane is cropped; 2 demos (3 toy episodes, one held out), 64 points, the default history of 2,
+    # horizon 4, 3 actions executed per call
+    assert "| door-open | flowpolicy | tiny | no | 2 / 64 / 2 / 4 / 3 | 0 | 4 | 8 | 0.001 | 0.05 |" in out
+
+
+def test_a_record_without_its_spec_reads_it_from_its_commands(root):
+    rec = json.loads((root / "docs" / "door-open__flowpolicy__s0__tiny.json").read_text())
+    assert (rec["n_points"], rec["n_obs_steps"], rec["horizon"], rec["n_action_steps"]) == (64, 2, 4, 4)
+    assert rec["demos"] == 2
+    old = {k: v for k, v in rec.items() if k not in ("demos", "n_points", "n_obs_steps", "horizon", "n_action_steps")}
+    old["commands"] = {**rec["commands"], "collect": "fp-collect --task door-open --episodes 11 --n-points 96",
+                       "train": "fp-train --data d.zarr --out p.pt --steps 4 --n-obs-steps 4 --horizon 8 --n-action-steps 3"}
+    assert "| no | 10 / 96 / 4 / 8 / 3 | 0 | 4 |" in probe_table([old])[-1]
 
 
 def test_the_table_names_a_probe_s_non_default_flow_settings(root):
@@ -120,6 +132,7 @@ def exit_code(argv: list[str]) -> int:
     (["--task", "shelf-place", "--name", "x"], "shelf-place is a test task"),
     (["--task", "juggle", "--name", "x"], "unknown task 'juggle'"),
     (["--task", "door-open", "--name", "x", "--method", "dp3"], "invalid choice: 'dp3'"),
+    (["--task", "door-open", "--name", "x", "--demos", "0"], "expected a whole number >= 1, got '0'"),
 ])
 def test_bad_arguments_are_one_line(tmp_path, argv, message, capsys):
     assert exit_code(argv + ["--docs", str(tmp_path)]) == 2
@@ -172,3 +185,33 @@ def test_a_probe_of_another_point_count_collects_its_own_demos(tmp_path):
     assert (data / "data").is_dir() and not (tmp_path / "matrix" / "data" / "door-open.zarr").exists()
     trained = calls["fp-train"]
     assert trained[trained.index("--data") + 1] == str(data) and trained.count("--n-points") == 1
+
+
+@pytest.mark.parametrize("demos, extra, name", [(20, [], "door-open-20demos.zarr"),
+                                                (20, ["--n-points", "96"], "door-open-96pts-20demos.zarr")])
+def test_a_probe_of_another_number_of_demos_collects_its_own(tmp_path, demos, extra, name):
+    calls = {}
+
+    def collect(argv):
+        calls["fp-collect"] = argv
+        out = argv[argv.index("--out") + 1]
+        n = int(argv[argv.index("--n-points") + 1])
+        make_toy_dataset(out, episodes=3, length=20, n_points=n, task="door-open",
+                         observation=ObsConfig.for_task("door-open", n_points=n).to_dict())
+        return 0
+
+    def train(argv):
+        calls["fp-train"] = argv
+        return 3
+
+    s = Settings(**results_matrix.SETTINGS)
+    with pytest.raises(probe.ResultsError, match="fp-train exited with status 3"):
+        probe.run_probe(Run("door-open", "flowpolicy", 0), s, "d20", tmp_path / "matrix", tmp_path / "probes",
+                        tmp_path / "docs", extra, {"fp-collect": collect, "fp-train": train},
+                        log=lambda line: None, demos=demos)
+    collected = calls["fp-collect"]
+    assert collected[collected.index("--episodes") + 1] == str(demos + 1)        # the demos and one held out
+    assert collected[collected.index("--seed") + 1] == str(s.demo_seed)          # the matrix's layouts first
+    trained = calls["fp-train"]
+    assert trained[trained.index("--data") + 1] == str(tmp_path / "matrix" / "data" / name)
+    assert probe.probe_data("door-open", s, tmp_path / "matrix", [], s.demos)[1].name == "door-open.zarr"
