@@ -11,6 +11,7 @@ import time
 
 import torch
 
+from flowpolicy.policy.cpu_units import cpu_units
 from flowpolicy.user_errors import fail
 
 from .harness import ServerStartError
@@ -24,18 +25,9 @@ def _write(result: dict, path: str | None) -> None:
             f.write(text + "\n")
 
 
-def _cpu_units() -> list[str]:
-    """The CPU's low-precision units (Linux /proc/cpuinfo flags), which decide what bf16 / int8 gain."""
-    try:
-        flags = next((line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags")), [])
-    except OSError:
-        return []
-    return [f for f in ("avx512_bf16", "amx_bf16", "avx512_vnni", "amx_int8") if f in flags]
-
-
 def _machine() -> dict:
     return {"machine": platform.machine(), "processor": platform.processor(), "python": platform.python_version(),
-            "cpu_units": _cpu_units(),
+            "cpu_units": cpu_units() or [],
             "torch": torch.__version__, "threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "date": time.strftime("%Y-%m-%d")}

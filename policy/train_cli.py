@@ -13,6 +13,7 @@ from flowpolicy.user_errors import INTERRUPTED, fail
 from .allocator import retain_freed_memory
 from .config import (DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, PolicySpec,
                      make_config)
+from .cpu_units import bf16_emulated
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
 from .train import FP_TRAIN_PRECISIONS, TrainConfig, split_episodes, train
@@ -130,6 +131,9 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
                          val_episodes=args.val_episodes, device=resolve_device(args.device), precision=args.precision)
     except (DatasetError, ValueError) as e:
         return fail("fp-train", str(e))
+    if tc.precision == "bf16" and tc.device == "cpu" and bf16_emulated():
+        print("fp-train: warning: this CPU has no AVX512-BF16 or AMX-BF16 units, so --precision bf16 runs "
+              "emulated and slower than fp32 (docs/training.md)", file=sys.stderr)
     task = args.task or data.attrs.get("task", "unknown")
     obs_meta = data.attrs.get("observation", {})
     on_eval = make_on_eval(args, task, obs_meta, config.spec) if make_on_eval else None

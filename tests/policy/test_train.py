@@ -228,3 +228,15 @@ def test_bf16_training_keeps_fp32_weights_and_learns(toy, tmp_path, capsys):
         TrainConfig(precision="fp16")
     with pytest.raises(ValueError, match="kernels must be"):
         TrainConfig(kernels="turbo")
+
+
+@pytest.mark.parametrize("emulated", [True, False])
+def test_bf16_on_a_cpu_without_bf16_units_warns_and_still_trains(toy, tmp_path, capsys, monkeypatch, emulated):
+    monkeypatch.setattr(train_cli, "bf16_emulated", lambda: emulated)
+    argv = ["--data", str(toy), "--out", str(tmp_path / "w.pt"), "--preset", "tiny", "--steps", "2",
+            "--batch-size", "8", "--no-progress", "--n-points", "16", "--device", "cpu"]
+    assert train_cli.main(argv + ["--precision", "bf16"]) == 0
+    err = capsys.readouterr().err
+    assert ("no AVX512-BF16 or AMX-BF16 units" in err) == emulated
+    assert train_cli.main(argv + ["--out", str(tmp_path / "f.pt")]) == 0       # fp32: nothing to warn about
+    assert "AMX" not in capsys.readouterr().err

@@ -1,0 +1,24 @@
+import pytest
+
+from flowpolicy.policy.cpu_units import bf16_emulated, cpu_units
+
+pytestmark = pytest.mark.unit
+
+AMX = "processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_tile amx_int8\n\n"
+ICE_LAKE = "processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_vnni\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n"
+
+
+@pytest.mark.parametrize("text, units, emulated", [
+    (AMX, ["avx512_bf16", "amx_bf16", "avx512_vnni", "amx_int8"], False),
+    (ICE_LAKE, ["avx512_vnni"], True),                 # the first processor's flags
+    ("processor\t: 0\n", [], True),                  # no flags line: no units
+])
+def test_units_come_from_the_first_flags_line(tmp_path, text, units, emulated):
+    (tmp_path / "cpuinfo").write_text(text)
+    assert cpu_units(tmp_path / "cpuinfo") == units
+    assert bf16_emulated(tmp_path / "cpuinfo") is emulated
+
+
+def test_unreadable_flags_are_unknown_not_emulated(tmp_path):
+    assert cpu_units(tmp_path / "missing") is None
+    assert bf16_emulated(tmp_path / "missing") is False
