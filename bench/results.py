@@ -6,6 +6,7 @@
     fp-bench results --report-only        # only rebuild the tables from docs/results/*.json
     fp-bench results --next               # the next matrix instead (NEXT in bench/results_matrix.py)
     fp-bench results --test               # the test set (TEST in bench/results_matrix.py): the test-set table
+    fp-bench results --test --demos 20    # the test set with 20 demos (TEST_MORE_DEMOS): its own table beside it
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
 resumes after an interruption, on another day or another machine):
@@ -99,8 +100,8 @@ def matrix(args, data=results_matrix) -> Matrix:
     if args.next and args.test:
         raise ValueError("--next and --test name different matrices; give one")
     if args.test:
-        return _own_matrix(args, data.TEST, defaults, tuple(parse_run(r, data) for r in data.TEST["runs"]),
-                           f"{PROG} --test", "--test")
+        decl, command = test_decl(args, data)
+        return _own_matrix(args, decl, defaults, tuple(parse_run(r, data) for r in decl["runs"]), command, "--test")
     if not args.next:
         given = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
         return Matrix(runs, replace(defaults, **given), Path(args.work or WORK), Path(args.docs or DOCS),
@@ -112,16 +113,28 @@ def matrix(args, data=results_matrix) -> Matrix:
     return _own_matrix(args, data.NEXT, defaults, own_runs, f"{PROG} --next", "--next")
 
 
+def test_decl(args, data) -> tuple[dict, str]:
+    """-> the test table that --test (with --demos N: the one declared at N demos) names, and its command."""
+    if args.demos is None or args.demos == data.SETTINGS["demos"]:
+        return data.TEST, f"{PROG} --test"
+    more = getattr(data, "TEST_MORE_DEMOS", {})
+    if args.demos not in more:
+        counts = ", ".join(str(n) for n in sorted({data.SETTINGS["demos"], *more}))
+        raise ValueError(f"no test table is declared at {args.demos} demos (declared: {counts}; "
+                         "TEST_MORE_DEMOS in bench/results_matrix.py)")
+    return more[args.demos], f"{PROG} --test --demos {args.demos}"
+
+
 def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str, flag: str) -> Matrix:
     """A matrix declared with its own folders and settings (NEXT or TEST); the folder and setting flags would
-    mix its files with another's, so they are refused."""
+    mix its files with another's, so they are refused (but --test --demos N, which names a test table)."""
     given = [f"--{k.replace('_', '-')}" for k in ("work", "docs", "report", "ship", *FLAGS)
-             if getattr(args, k) is not None]
+             if getattr(args, k) is not None and not (flag == "--test" and k == "demos")]
     if given:
         raise ValueError(f"{flag} runs its matrix with its own folders and settings (bench/results_matrix.py); "
                          f"drop {' '.join(given)}")
     return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
-                  Path(decl.get("report", REPORT)), {}, command)
+                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""))
 
 
 # The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
@@ -252,7 +265,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run_all(m, runs, commands or project_commands(), log, args.no_train_after)
         # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
         if args.test:
-            build_test(m.report, m.docs, list(m.runs), m.command, data)
+            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables)
         else:
             build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
         log(f"report: {m.report}")

@@ -80,3 +80,17 @@ TEST = {
         "coffee-button", "basketball", "pick-place", "shelf-place", "dial-turn", "peg-insert-side", "push",
         "stick-pull", "window-open", "sweep-into") for method in ("flowpolicy", "ddim")),
 }
+
+
+# More data than the paper's, beside the test set and never in its place (docs/RESULTS.md, "The test set with 20
+# demos", declared before its first run): the test set's runs and recipe with 20 training demos, by demo count.
+# `fp-bench results --test --demos 20` runs it into its own folders and report tables (their markers' suffix).
+# FlowPolicy first, the groups below the paper's figure first (the group goals are FlowPolicy's), then DDIM-10 in
+# the same order; the order only says which runs a short session makes first.
+_ORDER = ("basketball", "peg-insert-side", "sweep-into", "dial-turn", "window-open", "coffee-button",
+          "push", "pick-place", "stick-pull", "shelf-place")
+TEST_MORE_DEMOS = {
+    20: {"work": "runs/results-test-demos20", "folder": "test-demos20", "tables": "-demos20",
+         "settings": {**TEST["settings"], "demos": 20},
+         "runs": tuple(f"{task}/{method}/s0" for method in METHODS for task in _ORDER)},
+}

@@ -223,7 +223,8 @@ def commands(runs: dict, experts: dict) -> list[str]:
 TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-figure": "The paper's protocol figure",
           "probes": "Probes on validation layouts", "runs": "Every run", "pending": "Pending runs",
           "commands": "Reproduce", "low-precision": "Low precision", "test-set": "The test set",
-          "test-pending": "Pending test runs"}
+          "test-pending": "Pending test runs", "test-set-demos20": "The test set with 20 demos",
+          "test-pending-demos20": "Pending runs of the test set with 20 demos"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -232,7 +233,7 @@ def fill(text: str, name: str, lines: list[str], where: Path) -> str:
     i, j = text.find(start), text.find(end)
     block = "\n".join([start, *lines, end])
     if i < 0 and j < 0:
-        return text.rstrip("\n") + f"\n\n## {TITLES[name]}\n\n{block}\n"
+        return text.rstrip("\n") + f"\n\n## {TITLES.get(name, name)}\n\n{block}\n"
     if i < 0 or j < i or text.count(start) + text.count(end) > 2:    # never guess where the prose ends
         raise ResultsError(f"{where}: the markers of table {name!r} are not one start/end pair; mend them")
     return text[:i] + block + text[j + len(end):]
@@ -281,13 +282,14 @@ def test_table(runs: dict, experts: dict, groups: dict[str, str], paper: dict[st
     return out
 
 
-def build_test(report: Path, docs: Path, declared: list, command: str, data) -> Path:
+def build_test(report: Path, docs: Path, declared: list, command: str, data, suffix: str = "") -> Path:
     """Rewrites the test-set tables of `report` from <docs>/*.json (the test matrix's records): the table by
-    group, and the test runs still pending with the `command` that runs them."""
+    group, and the test runs still pending with the `command` that runs them; `suffix`: their markers' suffix
+    (test-set<suffix>, test-pending<suffix>), for a second test table beside the first."""
     runs, experts = load_results(docs) if docs.is_dir() else ({}, {})
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
-    tables = {"test-set": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
-              "test-pending": pending or ["None: every test run has a result."]}
+    tables = {f"test-set{suffix}": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
+              f"test-pending{suffix}": pending or ["None: every test run has a result."]}
     return _rewrite(report, tables)
 
 

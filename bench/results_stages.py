@@ -77,6 +77,7 @@ class Matrix:
     report: Path
     shipped: dict                      # Run -> Path of its exported checkpoint
     command: str = "fp-bench results"  # what runs this matrix; the report prints it beside the pending runs
+    tables: str = ""                   # the suffix of its report tables' markers (a second test-set table)
 
     def dataset(self, task: str) -> Path:
         return self.work / "data" / f"{task}.zarr"
