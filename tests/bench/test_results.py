@@ -385,6 +385,53 @@ def test_the_test_set_runs_in_its_own_folders_and_fills_its_table_by_group(tmp_p
         assert len(err) == 1 and says in err[0], (argv, err)
 
 
+def test_the_test_set_with_more_demos_has_its_own_folders_settings_and_tables(tmp_path, capsys):
+    tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "episodes": 1, "eval_seeds": (0, 1),
+            "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0}
+    report = tmp_path / "R.md"
+    data = _data()
+    data.TEST = {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d"), "report": str(report),
+                 "settings": {**tiny, "demos": 2}, "runs": ("coffee-button/flowpolicy/s0",)}
+    data.TEST_MORE_DEMOS = {3: {"work": str(tmp_path / "w3"), "folder": str(tmp_path / "d3"), "report": str(report),
+                                "tables": "-demos3", "settings": {**tiny, "demos": 3},
+                                "runs": ("coffee-button/flowpolicy/s0", "push/ddim/s0")}}
+    m = results.matrix(results.build_parser(data).parse_args(["--test", "--demos", "3"]), data)
+    assert (m.settings.demos, m.work, m.docs, m.tables) == (3, tmp_path / "w3", tmp_path / "d3", "-demos3")
+    assert results.matrix(results.build_parser(data).parse_args(["--test", "--demos", "10"]), data).work == tmp_path / "w"
+    fakes = Fakes()
+    assert results.main(["--test", "--demos", "3", "--runs", "coffee-button/flowpolicy/s0"], commands=fakes, data=data) == 0
+    rec = json.loads((tmp_path / "d3" / "coffee-button__flowpolicy__s0.json").read_text())
+    assert rec["settings"]["demos"] == 3 and "--episodes 4" in rec["commands"]["collect"]     # 3 demos + 1 held out
+    text = report.read_text()
+    assert "<!-- fp-bench results: test-set-demos3 -->" in text and "<!-- fp-bench results: test-set -->" not in text
+    assert "`push/ddim/s0`: `fp-bench results --test --demos 3 --runs push/ddim/s0`" in text
+    assert not (tmp_path / "d").exists()
+    capsys.readouterr()
+    for argv, says in ((["--test", "--demos", "7", "--list"], "no test table is declared at 7 demos (declared: 3, 10;"),
+                       (["--test", "--demos", "3", "--steps", "3", "--list"], "drop --steps")):
+        assert results.main(argv, data=data) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (argv, err)
+
+
+def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_demos_alone():
+    more = results_matrix.TEST_MORE_DEMOS[20]
+    assert more["settings"] == {**results_matrix.TEST["settings"], "demos": 20}
+    assert sorted(more["runs"]) == sorted(results_matrix.TEST["runs"])
+    assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
+
+
+def test_the_committed_20_demo_test_set_tables_are_what_its_jsons_give(tmp_path):
+    report = tmp_path / "RESULTS.md"
+    report.write_text((REPO / "docs" / "RESULTS.md").read_text())
+    m = results.matrix(results.build_parser().parse_args(["--test", "--demos", "20"]))
+    results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables)
+    assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
+    for path in (REPO / m.docs).glob("*__s*.json"):
+        rec = json.loads(path.read_text())
+        assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
+
+
 def _eval_summary(task: str, backend: str, successes: list[bool], precision: str | None = None) -> dict:
     """An fp-eval --backend summary with the keys the low-precision table reads."""
     return {"task": task, "episodes": [{"seed": i // 20, "episode": i % 20, "success": ok} for i, ok in enumerate(successes)],
