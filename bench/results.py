@@ -100,7 +100,7 @@ def matrix(args, data=results_matrix) -> Matrix:
     if args.next and args.test:
         raise ValueError("--next and --test name different matrices; give one")
     if args.test:
-        decl, command = test_decl(args, data)
+        decl, command = declared_test(args, data)
         return _own_matrix(args, decl, defaults, tuple(parse_run(r, data) for r in decl["runs"]), command, "--test")
     if not args.next:
         given = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
@@ -113,7 +113,7 @@ def matrix(args, data=results_matrix) -> Matrix:
     return _own_matrix(args, data.NEXT, defaults, own_runs, f"{PROG} --next", "--next")
 
 
-def test_decl(args, data) -> tuple[dict, str]:
+def declared_test(args, data) -> tuple[dict, str]:
     """-> the test table that --test (with --demos N: the one declared at N demos) names, and its command."""
     if args.demos is None or args.demos == data.SETTINGS["demos"]:
         return data.TEST, f"{PROG} --test"
