@@ -66,7 +66,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
                    help="run only these (repeatable; default: the declared matrix)")
     p.add_argument("--list", action="store_true", help="print the matrix and each run's status, run nothing")
     p.add_argument("--report-only", action="store_true", help="only rebuild the report from the result JSONs")
-    p.add_argument("--no-train-after", metavar="HH:MM", type=hhmm, help="start no training stage after this UTC time")
+    p.add_argument("--no-train-after", metavar="HH:MM", type=hhmm,
+                   help="start no training stage once the UTC clock next reads this (tomorrow's if today's has passed)")
     p.add_argument("--next", action="store_true", help="the next matrix instead (NEXT in bench/results_matrix.py): "
                    "its own folders, settings and report")
     p.add_argument("--test", action="store_true", help="the test set instead (TEST in bench/results_matrix.py): "
@@ -218,12 +219,21 @@ def status(run, m: Matrix) -> str:
             else f"training: step {done}/{steps} saved") + busy
 
 
+def deadline(hm: tuple[int, int], now: float) -> float:
+    """The epoch second of the first UTC HH:MM after `now`: a cutoff before the current time of day is the
+    next day's, so that a run started late in the evening may stop after midnight."""
+    day = now - now % 86400
+    at = day + hm[0] * 3600 + hm[1] * 60
+    return at if at > now else at + 86400
+
+
 def run_all(m: Matrix, runs: list, commands: Commands, log, no_train_after: tuple[int, int] | None = None) -> None:
     """Runs, records and ships what is missing of `runs`; a run that another process is on is skipped."""
+    stop_at = deadline(no_train_after, time.time()) if no_train_after else None
     for r in runs:
         if m.result(r).exists():
             continue
-        if no_train_after and tuple(time.gmtime()[3:5]) >= no_train_after and steps_done(r, m) != m.settings.steps:
+        if stop_at and time.time() >= stop_at and steps_done(r, m) != m.settings.steps:
             log(f"{r.label}: not started (past --no-train-after {'%02d:%02d' % no_train_after}); pending")
             continue
         with run_lock(m.ckpt(r)) as held:

@@ -6,10 +6,13 @@ seed 1's fails, for the policy and the expert alike.
 """
 from __future__ import annotations
 
+import calendar
 import contextlib
 import io
+import itertools
 import json
 import re
+import time
 import types
 from pathlib import Path
 
@@ -235,6 +238,27 @@ def test_bad_arguments_are_one_line_and_exit_2(tmp_path, argv, says, capsys):
     assert exit_code(results.main, ["--work", str(tmp_path), "--docs", str(tmp_path), "--list", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("fp-bench results: error: ") and says in err[0]
+
+
+def test_a_cutoff_before_the_time_of_day_is_the_next_day():
+    evening = calendar.timegm((2026, 12, 20, 22, 44, 0))
+    assert results.deadline((0, 49), evening) == calendar.timegm((2026, 12, 21, 0, 49, 0))
+    assert results.deadline((23, 5), evening) == calendar.timegm((2026, 12, 20, 23, 5, 0))
+    assert results.deadline((22, 44), evening) == calendar.timegm((2026, 12, 21, 22, 44, 0))
+
+
+def test_a_cutoff_earlier_today_lets_training_start_and_a_cutoff_passed_mid_run_stops_it(tmp_path, capsys,
+                                                                                       monkeypatch):
+    a_minute_ago = time.strftime("%H:%M", time.gmtime(time.time() - 60))
+    fakes = Fakes()
+    assert results.main(_args(tmp_path / "a", "--runs", RUN, "--no-train-after", a_minute_ago), commands=fakes) == 0
+    assert "fp-train" in fakes.calls
+    clock = itertools.chain([0.0], itertools.repeat(2 * 86400.0))   # the matrix starts, then a day passes
+    monkeypatch.setattr(results.time, "time", lambda: next(clock))
+    fakes = Fakes()
+    assert results.main(_args(tmp_path / "b", "--runs", RUN, "--no-train-after", "00:01"), commands=fakes) == 0
+    assert "fp-train" not in fakes.calls
+    assert f"{RUN}: not started (past --no-train-after 00:01); pending" in capsys.readouterr().out
 
 
 def test_a_report_with_a_broken_marker_pair_is_refused_and_left_as_it_is(tmp_path, capsys):
