@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, make_dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+from flowpolicy.policy.cpu_units import first_processor
+
 from . import results_matrix
 
 EXPERT = "python -m flowpolicy.sim_worker.expert_check"
@@ -162,9 +164,7 @@ SPEED_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx
 def machine() -> dict:
     """Where a record was made: CPU name, x86 family-model-stepping and its SPEED_FLAGS, cores, software."""
     import torch
-    cpu = Path("/proc/cpuinfo")
-    first = cpu.read_text().split("\n\n")[0].splitlines() if cpu.exists() else []     # the first processor
-    info = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in first)}
+    info = first_processor() or {}
     ident = [info.get(k) for k in ("cpu family", "model", "stepping")]
     return {"cpu": info.get("model name") or platform.processor() or platform.machine(),
             "cpu_id": "-".join(ident) if all(ident) else None,

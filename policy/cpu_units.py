@@ -10,13 +10,22 @@ UNITS = ("avx512_bf16", "amx_bf16", "avx512_vnni", "amx_int8")
 BF16_UNITS = ("avx512_bf16", "amx_bf16")
 
 
-def cpu_units(cpuinfo: Path = Path("/proc/cpuinfo")) -> list[str] | None:
-    """The CPU's flags among UNITS; None where they cannot be read (not Linux)."""
+def first_processor(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str] | None:
+    """The first processor's fields ("model name", "cpu family", "flags", ...); None where they cannot be read."""
     try:
         text = cpuinfo.read_text()
     except OSError:
         return None
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    lines = text.split("\n\n")[0].splitlines()
+    return {k.strip(): v.strip() for k, sep, v in (line.partition(":") for line in lines) if sep}
+
+
+def cpu_units(cpuinfo: Path = Path("/proc/cpuinfo")) -> list[str] | None:
+    """The CPU's flags among UNITS; None where they cannot be read (not Linux)."""
+    info = first_processor(cpuinfo)
+    if info is None:
+        return None
+    flags = info.get("flags", "").split()
     return [f for f in UNITS if f in flags]
 
 

@@ -1,6 +1,6 @@
 import pytest
 
-from flowpolicy.policy.cpu_units import bf16_emulated, cpu_units
+from flowpolicy.policy.cpu_units import bf16_emulated, cpu_units, first_processor
 
 pytestmark = pytest.mark.unit
 
@@ -22,3 +22,11 @@ def test_units_come_from_the_first_flags_line(tmp_path, text, units, emulated):
 def test_unreadable_flags_are_unknown_not_emulated(tmp_path):
     assert cpu_units(tmp_path / "missing") is None
     assert bf16_emulated(tmp_path / "missing") is False
+
+
+def test_the_first_processor_s_fields_are_read_up_to_the_first_blank_line(tmp_path):
+    (tmp_path / "cpuinfo").write_text("processor\t: 0\ncpu family\t: 6\nmodel\t\t: 106\nmodel name\t: Xeon\n"
+                                      "power management:\n\nprocessor\t: 1\nmodel\t\t: 143\n")
+    assert first_processor(tmp_path / "cpuinfo") == {"processor": "0", "cpu family": "6", "model": "106",
+                                                     "model name": "Xeon", "power management": ""}
+    assert first_processor(tmp_path / "missing") is None
