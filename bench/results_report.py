@@ -136,7 +136,7 @@ def probe_table(probes: list[dict]) -> list[str]:
         v, f = p["validation"], {k: p.get(k, getattr(ref, k)) for k in FLOW_FIELDS}
         said = {"target": f"target {f['target']}", "prediction": f"predicts the {f['prediction']}",
                 "num_segments": f"{f['num_segments']} segment" + ("s" if f["num_segments"] != 1 else ""),
-                "pair_limit": f"pairs within their {f['pair_limit']}"}
+                "pair_limit": f"pairs within their {f['pair_limit']}", "alpha": f"alpha {f['alpha']:g}"}
         flow = ", ".join([f"{f['delta_t']:g}"] + [said[k] for k in said if f[k] != getattr(ref, k)])
         seeds = ", ".join(f"{100 * x:.0f}" for x in v["success_per_seed"].values() if x is not None)
         mse = "-" if p.get("final_val_mse") is None else f"{p['final_val_mse']:.4f}"

@@ -192,7 +192,7 @@ def read_header(ckpt: Path) -> dict:
         raise ResultsError(f"{e}; move it away to redo it") from None
 
 
-FLOW_FIELDS = ("delta_t", "target", "prediction", "num_segments", "pair_limit")   # FlowPolicy's own settings
+FLOW_FIELDS = ("delta_t", "target", "prediction", "num_segments", "pair_limit", "alpha")   # FlowPolicy's own settings
 
 
 def flow_settings(cfg: dict) -> dict:

@@ -261,11 +261,12 @@ def make_config(
     prediction: str = ConsistencyConfig.prediction,
     num_segments: int = ConsistencyConfig.num_segments,
     pair_limit: str = ConsistencyConfig.pair_limit,
+    alpha: float = ConsistencyConfig.alpha,
 ) -> PolicyConfig:
     """A config from a named preset and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
-                                    pair_limit=pair_limit)
+                                    pair_limit=pair_limit, alpha=alpha)
     return PolicyConfig(spec=spec, network=PRESETS[preset], consistency=consistency, method=method, preset=preset)

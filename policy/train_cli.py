@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time segments of the consistency loss (flowpolicy only; default %(default)d, the paper's): "
                         "only pairs in the last one reach the data itself, the others meet their segment's end by consistency "
                         "(or, with --pair-limit segment, at its end point)")
+    p.add_argument("--alpha", type=float, default=ConsistencyConfig.alpha,
+                   help="weight of the velocity term of the consistency loss, |v(t) - v(t + delta_t)|^2 (flowpolicy "
+                        "only; default %(default)g, the reference's; docs/training.md)")
     p.add_argument("--pair-limit", default=ConsistencyConfig.pair_limit, choices=PAIR_LIMITS,
                    help="how far a consistency pair's later time t + delta_t may reach (flowpolicy only): the end "
                         "of the flow (default, the reference code's) or the end of t's own segment (the paper's "
@@ -117,7 +120,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
-                             pair_limit=args.pair_limit, horizon=args.horizon, n_obs_steps=args.n_obs_steps,
+                             pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon, n_obs_steps=args.n_obs_steps,
                              n_action_steps=args.n_action_steps)
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs

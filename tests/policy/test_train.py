@@ -94,11 +94,13 @@ def test_fp_train_flow_options_reach_the_checkpoint(toy, tmp_path, capsys):
     out = tmp_path / "m.pt"
     assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
                            "--batch-size", "8", "--prediction", "sample", "--num-segments", "1",
-                           "--pair-limit", "segment", "--no-progress"]) == 0
+                           "--pair-limit", "segment", "--alpha", "0.01", "--no-progress"]) == 0
     cc = load_checkpoint(out).config.consistency
-    assert (cc.prediction, cc.num_segments, cc.pair_limit) == ("sample", 1, "segment")
+    assert (cc.prediction, cc.num_segments, cc.pair_limit, cc.alpha) == ("sample", 1, "segment", 0.01)
     assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--num-segments", "0"]) == 2
     assert "num_segments must be a positive integer" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "a.pt"), "--alpha", "-1"]) == 2
+    assert "alpha must be >= 0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         train_cli.main(["--data", str(toy), "--out", str(out), "--prediction", "noise"])
     assert "invalid choice" in capsys.readouterr().err
