@@ -120,8 +120,8 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
         config = make_config(args.preset, n_points=n_points, state_dim=data.data["state"].shape[1],
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
-                             pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon, n_obs_steps=args.n_obs_steps,
-                             n_action_steps=args.n_action_steps)
+                             pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon,
+                             n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps)
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps
