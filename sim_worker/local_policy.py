@@ -12,9 +12,12 @@ import numpy as np
 
 
 class LocalPolicy:
-    def __init__(self, ckpt, device: str = "cpu", noise_seed: int | None = 0, backend: str = "eager"):
+    def __init__(self, ckpt, device: str = "cpu", noise_seed: int | None = 0, backend: str = "eager",
+                 flow_steps: int | None = None):
         """`ckpt`: a checkpoint path, or an already loaded `flowpolicy.policy.checkpoint.Checkpoint`.
-        backend: as fp-serve's (flowpolicy.policy.backends); "eager" runs the checkpoint's network as is."""
+        backend: as fp-serve's (flowpolicy.policy.backends); "eager" runs the checkpoint's network as is.
+        flow_steps: FlowPolicy only, network evaluations per action chunk (None: the checkpoint's, 1);
+        N > 1 integrates the same velocity field in N Euler steps, to measure what one step costs."""
         import torch
 
         from flowpolicy.policy.backends import build_backend
@@ -29,6 +32,15 @@ class LocalPolicy:
         self.device = device
         self.spec = self.ckpt.spec
         self.backend = build_backend(self.ckpt.policy, backend, device, name=self.ckpt.name)
+        if flow_steps is not None:
+            if self.ckpt.method != "flowpolicy":
+                raise ValueError(f"flow steps apply to FlowPolicy checkpoints; {self.path} is {self.ckpt.method}")
+            if flow_steps < 1:
+                raise ValueError(f"flow steps must be >= 1, got {flow_steps}")
+            if self.backend.runtime is not None:
+                raise ValueError(f"backend {self.backend.name} runs the exported one-step network; "
+                                 "flow steps need the torch network (backend eager)")
+        self.flow_steps = flow_steps
         self.n_obs_steps = self.spec.n_obs_steps
         self.history = ObservationHistory(self.spec.n_obs_steps)
         self.generator = None
@@ -56,13 +68,20 @@ class LocalPolicy:
         with torch.inference_mode():
             out = self.backend.policy.predict_action(
                 torch.from_numpy(pts)[None].to(self.device), torch.from_numpy(pos)[None].to(self.device),
-                generator=self.generator)                       # (1, executed_steps, Da)
+                generator=self.generator, num_steps=self.flow_steps)  # (1, executed_steps, Da)
         return out[0].float().cpu().numpy()
+
+    def _network_evaluations(self) -> int:
+        cfg = self.ckpt.policy.config
+        if self.ckpt.method == "ddim":
+            return cfg.ddim.num_inference_steps
+        return self.flow_steps or cfg.consistency.num_inference_steps
 
     def describe(self) -> dict:
         s = self.spec
         return {"kind": "local", "ckpt": self.path, "name": self.ckpt.name, "task": self.ckpt.task,
                 "method": self.ckpt.method, "device": self.device,
                 "backend": self.backend.name, "precision": self.backend.precision, "n_points": s.n_points,
+                "network_evaluations": self._network_evaluations(),
                 "state_dim": s.state_dim, "action_dim": s.action_dim, "n_obs_steps": s.n_obs_steps,
                 "executed_steps": s.executed_steps}

@@ -79,8 +79,29 @@ def test_pipeline_follows_the_checkpoint_and_refuses_mismatches(tmp_path, capsys
     assert "state_dim: adroit-door gives 24, model takes 9" in capsys.readouterr().err
 
 
+def test_flow_steps_integrate_the_same_field(tiny_checkpoint, tmp_path):
+    """--flow-steps N: N Euler steps of the checkpoint's field on the same noise; 1 is the default sampler."""
+    rng = np.random.default_rng(2)
+    frame = (rng.uniform(-1, 1, (64, 3)).astype(np.float32), rng.uniform(0, 1, 9).astype(np.float32))
+    one, also_one, three = (LocalPolicy(tiny_checkpoint, noise_seed=4, flow_steps=n) for n in (None, 1, 3))
+    a, b, c = one.act(*frame), also_one.act(*frame), three.act(*frame)
+    np.testing.assert_array_equal(a, b)
+    pts, pos = (torch.from_numpy(x)[None, None].repeat(1, 2, *([1] * x.ndim)) for x in frame)
+    with torch.inference_mode():
+        ref = three.ckpt.policy.predict_action(pts, pos, generator=torch.Generator().manual_seed(4), num_steps=3)
+    np.testing.assert_allclose(c, ref[0].numpy(), rtol=1e-5, atol=1e-6)
+    assert np.abs(a - c).max() > 1e-4
+    assert (one.describe()["network_evaluations"], three.describe()["network_evaluations"]) == (1, 3)
+    out = tmp_path / "e.json"
+    assert _exit_code(["--ckpt", tiny_checkpoint, "--flow-steps", "2", "--episodes", "1", "--seeds", "0",
+                       "--max-steps", "3", "--json", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["policy"]["network_evaluations"] == 2
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--ckpt", "/nonexistent/model.pt"], "fp-eval: error: /nonexistent/model.pt"),
+    (["--flow-steps", "0"], "fp-eval: error: flow steps must be >= 1, got 0"),
+    (["--flow-steps", "2", "--backend", "onnx"], "fp-eval: error: backend onnx runs the exported one-step network"),
     (["--seeds", "x"], "fp-eval: error: bad seed list 'x'"),
     (["--record-failures"], "fp-eval: error: --record-failures needs --record PATH"),
 ])
@@ -108,6 +129,13 @@ def test_collect_train_evaluate(tmp_path):
                        "--no-progress"]) == 0
     obs = json.loads(out.read_text())["observation"]
     assert (obs["image_size"], obs["n_points"], obs["camera"]) == (84, 256, "corner2")
+
+
+def test_flow_steps_refuse_a_ddim_checkpoint(tmp_path, capsys):
+    ckpt = str(make_tiny_checkpoint(tmp_path / "ddim.pt", method="ddim"))
+    assert LocalPolicy(ckpt).describe()["network_evaluations"] == 10
+    assert _exit_code(["--ckpt", ckpt, "--flow-steps", "2", "--episodes", "1"]) == 2
+    assert "flow steps apply to FlowPolicy checkpoints" in capsys.readouterr().err
 
 
 def test_fp_eval_backends_are_fp_serves():
