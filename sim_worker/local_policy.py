@@ -31,15 +31,14 @@ class LocalPolicy:
             self.ckpt, self.path = load_checkpoint(ckpt, device=device), str(ckpt)
         self.device = device
         self.spec = self.ckpt.spec
+        if flow_steps is not None and self.ckpt.method != "flowpolicy":
+            raise ValueError(f"flow steps apply to FlowPolicy checkpoints; {self.path} is {self.ckpt.method}")
+        if flow_steps is not None and flow_steps < 1:
+            raise ValueError(f"flow steps must be >= 1, got {flow_steps}")
         self.backend = build_backend(self.ckpt.policy, backend, device, name=self.ckpt.name)
-        if flow_steps is not None:
-            if self.ckpt.method != "flowpolicy":
-                raise ValueError(f"flow steps apply to FlowPolicy checkpoints; {self.path} is {self.ckpt.method}")
-            if flow_steps < 1:
-                raise ValueError(f"flow steps must be >= 1, got {flow_steps}")
-            if self.backend.runtime is not None:
-                raise ValueError(f"backend {self.backend.name} runs the exported one-step network; "
-                                 "flow steps need the torch network (backend eager)")
+        if flow_steps is not None and self.backend.runtime is not None:
+            raise ValueError(f"backend {self.backend.name} runs the exported one-step network; "
+                             "flow steps need the torch network (backend eager or folded)")
         self.flow_steps = flow_steps
         self.n_obs_steps = self.spec.n_obs_steps
         self.history = ObservationHistory(self.spec.n_obs_steps)
