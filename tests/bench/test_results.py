@@ -513,3 +513,18 @@ def test_an_interrupted_collection_never_passes_for_a_dataset(tmp_path):
     assert not data.exists()
     results_stages.collect_into(data, argv, {"fp-collect": Fakes.collect}, lambda line: None)
     assert (data / "data").is_dir() and not results_stages.partial_path(data).exists()  # the leftover was replaced
+
+
+def test_the_one_step_cost_table_quotes_its_jsons():
+    """docs/RESULTS.md's `fp-eval --flow-steps` table: each cell's episodes and the policy's evaluations
+    are those of the committed JSON it names."""
+    text = (REPO / "docs" / "RESULTS.md").read_text()
+    section = text.split("### What sampling in one step costs", 1)[1].split("\n### ", 1)[0]
+    rows = re.findall(r"^\| (pick-place-wall|hammer) \| (.+?) \| (.+?) \| (.+?) \|", section, re.M)
+    assert [r[0] for r in rows] == ["pick-place-wall", "hammer"]
+    for task, *cells in rows:
+        for n, cell in zip((1, 2, 4), cells):
+            rec = json.loads((REPO / "docs" / "results" / "diagnostics" / f"{task}__flow-steps{n}.json").read_text())
+            wins = sum(e["success"] for e in rec["episodes"])
+            assert f"({wins}/{rec['n_episodes']};" in cell, (task, n, cell)
+            assert rec["policy"]["network_evaluations"] == n and rec["layout_stream"] == "validation"
