@@ -7,6 +7,7 @@
     fp-bench results --next               # the next matrix instead (NEXT in bench/results_matrix.py)
     fp-bench results --test               # the test set (TEST in bench/results_matrix.py): the test-set table
     fp-bench results --test --demos 20    # the test set with 20 demos (TEST_MORE_DEMOS): its own table beside it
+    fp-bench results --test --train-seed 1  # a second training seed (TEST_MORE_SEEDS): its table, seeds side by side
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
 resumes after an interruption, on another day or another machine):
@@ -72,6 +73,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
                    "its own folders, settings and report")
     p.add_argument("--test", action="store_true", help="the test set instead (TEST in bench/results_matrix.py): "
                    "test tasks, never tuned on; its own folders and settings, the report's test-set table")
+    p.add_argument("--train-seed", type=int, metavar="N",
+                   help="with --test: the test table of training seed N (TEST_MORE_SEEDS; default 0, TEST's)")
     p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
     p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
     p.add_argument("--report", help=f"report whose tables to rebuild (default {REPORT})")
@@ -115,7 +118,17 @@ def matrix(args, data=results_matrix) -> Matrix:
 
 
 def declared_test(args, data) -> tuple[dict, str]:
-    """-> the test table that --test (with --demos N: the one declared at N demos) names, and its command."""
+    """-> the test table that --test (with --demos N: the one declared at N demos; with --train-seed N: the one
+    declared at training seed N) names, and its command."""
+    if args.train_seed:
+        more = getattr(data, "TEST_MORE_SEEDS", {})
+        if args.demos is not None and args.demos != data.SETTINGS["demos"]:
+            raise ValueError("--demos and --train-seed name different test tables; give one")
+        if args.train_seed not in more:
+            seeds = ", ".join(str(n) for n in sorted({0, *more}))
+            raise ValueError(f"no test table is declared at training seed {args.train_seed} (declared: {seeds}; "
+                             "TEST_MORE_SEEDS in bench/results_matrix.py)")
+        return more[args.train_seed], f"{PROG} --test --train-seed {args.train_seed}"
     if args.demos is None or args.demos == data.SETTINGS["demos"]:
         return data.TEST, f"{PROG} --test"
     more = getattr(data, "TEST_MORE_DEMOS", {})
@@ -134,8 +147,9 @@ def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str,
     if given:
         raise ValueError(f"{flag} runs its matrix with its own folders and settings (bench/results_matrix.py); "
                          f"drop {' '.join(given)}")
+    beside = Path(DOCS) / decl["beside"] if "beside" in decl else None
     return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
-                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""))
+                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside)
 
 
 # The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
@@ -263,10 +277,16 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
     try:
         m = matrix(args, data)
         runs = list(dict.fromkeys(parse_run(r, data) for r in args.runs)) if args.runs else list(m.runs)
+        if args.train_seed is not None and not args.test:
+            raise ValueError("--train-seed names a test table; give it with --test")
         strays = [r.label for r in runs if (r.task in data.TEST_TASKS) != args.test]
         if strays:
             raise ValueError(f"{strays[0]}: " + ("a development task; the test set (--test) runs test tasks only"
                                                  if args.test else "a test task: it runs with --test only"))
+        off_seed = [r.label for r in runs if args.test and r.seed not in {d.seed for d in m.runs}]
+        if off_seed:
+            raise ValueError(f"{off_seed[0]}: not a run of this test table (its training seed: "
+                             f"{', '.join(sorted({f's{d.seed}' for d in m.runs}))}; --train-seed names another)")
         if args.list:
             for r in runs:
                 log(f"{r.label:36s} {status(r, m)}")
@@ -275,7 +295,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run_all(m, runs, commands or project_commands(), log, args.no_train_after)
         # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
         if args.test:
-            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables)
+            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside)
         else:
             build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
         log(f"report: {m.report}")

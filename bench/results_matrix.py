@@ -58,7 +58,7 @@ SHIPPED = {"door-open/flowpolicy/s1": "checkpoints/door-open.pt"}
 
 # A next matrix runs beside the declared one (`fp-bench results --next`), in its own folders, so that the
 # declared table stays whole until the next one has every row; None while none is in progress. Its "runs"
-# (default: RUNS) name the runs it has. In progress: the development tasks at the test set's recipe (4000 steps,
+# (default: RUNS) name the runs it has. Declared: the development tasks at the test set's recipe (4000 steps,
 # bf16), training seed 0, FlowPolicy first: does the recipe chosen for the test set keep the five-task table?
 NEXT = {
     "folder": "dev-steps4000-bf16", "work": "runs/results-dev-4000-bf16",
@@ -93,4 +93,19 @@ TEST_MORE_DEMOS = {
     20: {"work": "runs/results-test-demos20", "folder": "test-demos20", "tables": "-demos20",
          "settings": {**TEST["settings"], "demos": 20},
          "runs": tuple(f"{task}/{method}/s0" for method in METHODS for task in _ORDER)},
+}
+
+
+# A second training seed beside the test set and never in its place (docs/RESULTS.md, "A second training seed on
+# the test set", declared before its first run): TEST's tasks, demos, recipe and evaluation episodes, training seed
+# 1 alone differs, by seed. It shares TEST's work folder (the same collected demos; checkpoints are named by seed),
+# keeps its own records and tables, and its report sets the two seeds side by side ("beside": seed 0's records), so
+# that the methods' gap can be told from one seed's spread. Task by task, both methods each; the tasks whose seed-0
+# difference between the methods was largest first. The order only says which runs a short session makes first.
+_SEED_ORDER = ("push", "pick-place", "peg-insert-side", "shelf-place", "stick-pull", "basketball", "sweep-into",
+               "dial-turn", "window-open", "coffee-button")
+TEST_MORE_SEEDS = {
+    1: {"work": TEST["work"], "folder": "test-s1", "tables": "-s1", "settings": TEST["settings"],
+        "beside": TEST["folder"],
+        "runs": tuple(f"{task}/{method}/s1" for task in _SEED_ORDER for method in METHODS)},
 }

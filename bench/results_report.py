@@ -224,7 +224,9 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "probes": "Probes on validation layouts", "runs": "Every run", "pending": "Pending runs",
           "commands": "Reproduce", "low-precision": "Low precision", "test-set": "The test set",
           "test-pending": "Pending test runs", "test-set-demos20": "The test set with 20 demos",
-          "test-pending-demos20": "Pending runs of the test set with 20 demos"}
+          "test-pending-demos20": "Pending runs of the test set with 20 demos",
+          "test-set-s1": "The test set at training seed 1", "test-pending-s1": "Pending runs at training seed 1",
+          "test-seeds-s1": "The test set's two training seeds side by side"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -282,14 +284,73 @@ def test_table(runs: dict, experts: dict, groups: dict[str, str], paper: dict[st
     return out
 
 
-def build_test(report: Path, docs: Path, declared: list, command: str, data, suffix: str = "") -> Path:
+def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[str, str],
+                paper: dict[str, tuple]) -> list[str]:
+    """Two test tables of one recipe at two training seeds side by side: per task each method's success at each
+    seed and the two-seed mean; then, over the tasks with all four runs, the group means beside the paper's, the
+    test-set means, the per-task gap between the methods with its standard error, and how far one method's
+    figure moves from seed to seed."""
+    import numpy as np
+
+    def rate(runs, task, m):
+        rec = next(iter(_of(runs, task, m)), None)
+        return None if rec is None else 100 * rec["success_mean"]
+
+    def pair(a, b):
+        return " / ".join("pending" if x is None else f"{x:.1f}" for x in (a, b))
+
+    s0, s1 = seeds
+    out = [f"| group | task | FlowPolicy s{s0} / s{s1} % | DDIM s{s0} / s{s1} % | two-seed mean, FlowPolicy / DDIM % |",
+           "|---|---|---|---|---|"]
+    both: dict[str, list[tuple[float, float]]] = {}
+    moves: dict[str, list[float]] = {"flowpolicy": [], "ddim": []}
+    for group in paper:
+        for task in [t for t, g in groups.items() if g == group]:
+            r = {m: (rate(first, task, m), rate(second, task, m)) for m in ("flowpolicy", "ddim")}
+            done = all(x is not None for xs in r.values() for x in xs)
+            means = {m: float(np.mean(xs)) for m, xs in r.items()} if done else {}
+            for m, (a, b) in r.items():
+                if a is not None and b is not None:
+                    moves[m].append(abs(a - b))
+            if done:
+                both.setdefault(group, []).append((means["flowpolicy"], means["ddim"]))
+            mean = f"{means['flowpolicy']:.1f} / {means['ddim']:.1f}" if done else "pending"
+            out.append(f"| {group} | {task} | {pair(*r['flowpolicy'])} | {pair(*r['ddim'])} | {mean} |")
+    out += ["", "| group | tasks with both seeds of both methods | FlowPolicy mean % | DDIM mean % | "
+            "paper FlowPolicy / DP3 (top-5 protocol) |", "|---|---|---|---|---|"]
+    for group, (fp, dp3, _) in paper.items():
+        got = both.get(group, [])
+        cells = [f"{np.mean([x[i] for x in got]):.1f}" if got else "pending" for i in (0, 1)]
+        out.append(f"| {group} | {len(got)} of {sum(g == group for g in groups.values())} | {cells[0]} | {cells[1]} "
+                   f"| {fp} / {dp3} |")
+    every = [x for got in both.values() for x in got]
+    if every:
+        gap = np.array([f - d for f, d in every])
+        se = f", standard error {gap.std(ddof=1) / np.sqrt(len(gap)):.1f}" if len(gap) > 1 else ""
+        out.append(f"\nOver the {len(every)} of {len(groups)} task(s) with both seeds of both methods: FlowPolicy "
+                   f"**{np.mean([f for f, _ in every]):.1f}%**, DDIM **{np.mean([d for _, d in every]):.1f}%**; "
+                   f"FlowPolicy minus DDIM per task, two-seed means: mean {gap.mean():+.1f} points{se}.")
+    for m, xs in moves.items():
+        if xs:
+            out.append(f"\n{NAMES[m]}, seed s{s0} to s{s1} on the same task: median move {np.median(xs):.1f} points, "
+                       f"largest {max(xs):.1f} ({len(xs)} task(s)).")
+    return out
+
+
+def build_test(report: Path, docs: Path, declared: list, command: str, data, suffix: str = "",
+               beside: Path | None = None) -> Path:
     """Rewrites the test-set tables of `report` from <docs>/*.json (the test matrix's records): the table by
     group, and the test runs still pending with the `command` that runs them; `suffix`: their markers' suffix
-    (test-set<suffix>, test-pending<suffix>), for a second test table beside the first."""
+    (test-set<suffix>, test-pending<suffix>), for a second test table beside the first; `beside`: the records of
+    the same recipe at another training seed, set side by side with these in the table test-seeds<suffix>."""
     runs, experts = load_results(docs) if docs.is_dir() else ({}, {})
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
     tables = {f"test-set{suffix}": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
               f"test-pending{suffix}": pending or ["None: every test run has a result."]}
+    if beside is not None:
+        first = load_results(beside)[0] if beside.is_dir() else {}
+        seeds = (min((r[2] for r in first), default=0), declared[0][2])
+        tables[f"test-seeds{suffix}"] = seeds_table(first, runs, seeds, data.TEST_TASKS, data.PAPER_GROUPS)
     return _rewrite(report, tables)
 
 

@@ -445,15 +445,89 @@ def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_de
     assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
 
 
-def test_the_committed_20_demo_test_set_tables_are_what_its_jsons_give(tmp_path):
+@pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"]])
+def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give(tmp_path, table):
     report = tmp_path / "RESULTS.md"
     report.write_text((REPO / "docs" / "RESULTS.md").read_text())
-    m = results.matrix(results.build_parser().parse_args(["--test", "--demos", "20"]))
-    results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables)
+    m = results.matrix(results.build_parser().parse_args(["--test", *table]))
+    beside = REPO / m.beside if m.beside else None
+    results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables, beside)
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
     for path in (REPO / m.docs).glob("*__s*.json"):
         rec = json.loads(path.read_text())
         assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
+
+
+def test_the_test_set_at_another_training_seed_shares_its_demos_and_sets_the_seeds_side_by_side(tmp_path, capsys):
+    tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "demos": 2, "episodes": 1,
+            "eval_seeds": (0, 1), "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0}
+    report = tmp_path / "R.md"
+    data = _data()
+    data.TEST = {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d"), "report": str(report),
+                 "settings": tiny, "runs": ("coffee-button/flowpolicy/s0", "coffee-button/ddim/s0")}
+    data.TEST_MORE_SEEDS = {1: {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d1"), "report": str(report),
+                                "tables": "-s1", "settings": tiny, "beside": str(tmp_path / "d"),
+                                "runs": ("coffee-button/flowpolicy/s1", "coffee-button/ddim/s1", "push/ddim/s1")}}
+    fakes = Fakes()
+    assert results.main(["--test"], commands=fakes, data=data) == 0
+    assert results.main(["--test", "--train-seed", "1", "--runs", "coffee-button/flowpolicy/s1",
+                         "--runs", "coffee-button/ddim/s1"], commands=fakes, data=data) == 0
+    assert fakes.calls.count("fp-collect") == 1 and fakes.calls.count("fp-train") == 4   # seed 1 reuses the demos
+    rec = json.loads((tmp_path / "d1" / "coffee-button__ddim__s1.json").read_text())
+    assert rec["train_seed"] == 1 and "--seed 1" in rec["commands"]["train"] and "--data " + str(tmp_path / "w") in \
+        rec["commands"]["train"]
+    assert not (tmp_path / "d" / "coffee-button__ddim__s1.json").exists()
+    text = report.read_text()
+    assert "<!-- fp-bench results: test-set-s1 -->" in text and "<!-- fp-bench results: test-seeds-s1 -->" in text
+    assert "| easy | coffee-button | 50.0 / 50.0 | 50.0 / 50.0 | 50.0 / 50.0 |" in text
+    assert "| hard | push | pending / pending | pending / pending | pending |" in text
+    assert "| easy | 1 of 3 | 50.0 | 50.0 | 90.2 / 87.3 |" in text
+    assert "`push/ddim/s1`: `fp-bench results --test --train-seed 1 --runs push/ddim/s1`" in text
+    capsys.readouterr()
+    for argv, says in ((["--test", "--train-seed", "2", "--list"], "no test table is declared at training seed 2 "
+                                                                  "(declared: 0, 1;"),
+                       (["--test", "--train-seed", "1", "--demos", "3", "--list"], "give one"),
+                       (["--train-seed", "1", "--list"], "give it with --test"),
+                       (["--test", "--train-seed", "1", "--runs", "push/ddim/s0", "--list"],
+                        "push/ddim/s0: not a run of this test table (its training seed: s1;"),
+                       (["--test", "--runs", "push/ddim/s1", "--list"], "its training seed: s0;")):
+        assert results.main(argv, data=data) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (argv, err)
+
+
+def _rec(task: str, method: str, seed: int, rate: float) -> dict:
+    return {"task": task, "method": method, "train_seed": seed, "success_mean": rate}
+
+
+def test_the_seeds_table_averages_the_seeds_and_gives_the_gap_with_its_standard_error():
+    groups = {"a": "easy", "b": "easy", "c": "hard"}
+    paper = {"easy": (90.2, 87.3, 21), "hard": (37.2, 32.7, 4)}
+    first = {(t, m, 0): _rec(t, m, 0, r) for t, m, r in
+             (("a", "flowpolicy", 0.5), ("a", "ddim", 0.7), ("b", "flowpolicy", 1.0), ("b", "ddim", 1.0),
+              ("c", "flowpolicy", 0.2), ("c", "ddim", 0.4))}
+    second = {(t, m, 1): _rec(t, m, 1, r) for t, m, r in
+              (("a", "flowpolicy", 0.7), ("a", "ddim", 0.5), ("b", "flowpolicy", 0.9), ("b", "ddim", 1.0),
+               ("c", "flowpolicy", 0.3))}
+    text = "\n".join(results_report.seeds_table(first, second, (0, 1), groups, paper))
+    assert "| FlowPolicy s0 / s1 % | DDIM s0 / s1 % |" in text
+    assert "| easy | a | 50.0 / 70.0 | 70.0 / 50.0 | 60.0 / 60.0 |" in text
+    assert "| easy | b | 100.0 / 90.0 | 100.0 / 100.0 | 95.0 / 100.0 |" in text
+    assert "| hard | c | 20.0 / 30.0 | 40.0 / pending | pending |" in text      # c's DDIM seed 1 is missing
+    assert "| easy | 2 of 2 | 77.5 | 80.0 | 90.2 / 87.3 |" in text and "| hard | 0 of 1 | pending | pending |" in text
+    # gaps 0.0 and -5.0: mean -2.5, sd 3.54, se 2.5
+    assert "Over the 2 of 3 task(s) with both seeds of both methods: FlowPolicy **77.5%**, DDIM **80.0%**; " \
+           "FlowPolicy minus DDIM per task, two-seed means: mean -2.5 points, standard error 2.5." in text
+    # FlowPolicy moves 20, 10, 10 (c counts: both of its seeds ran); DDIM 20, 0
+    assert "FlowPolicy (one-step), seed s0 to s1 on the same task: median move 10.0 points, largest 20.0 (3 task(s))." in text
+    assert "DDIM baseline, seed s0 to s1 on the same task: median move 10.0 points, largest 20.0 (2 task(s))." in text
+
+
+def test_the_declared_second_seed_differs_from_the_test_set_in_its_training_seed_alone():
+    more = results_matrix.TEST_MORE_SEEDS[1]
+    assert more["settings"] == results_matrix.TEST["settings"] and more["work"] == results_matrix.TEST["work"]
+    assert sorted(more["runs"]) == sorted(r.replace("/s0", "/s1") for r in results_matrix.TEST["runs"])
+    assert more["folder"] != results_matrix.TEST["folder"] and more["beside"] == results_matrix.TEST["folder"]
 
 
 def _eval_summary(task: str, backend: str, successes: list[bool], precision: str | None = None) -> dict:
