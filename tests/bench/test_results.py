@@ -458,6 +458,19 @@ def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give
         assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
 
 
+def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_training_seed_alone():
+    for path in (REPO / "docs" / "results" / "test-s1").glob("*__s1.json"):
+        rec = json.loads(path.read_text())
+        first = json.loads((REPO / "docs" / "results" / "test" / path.name.replace("__s1.json", "__s0.json")).read_text())
+        assert rec["train_seed"] == 1 and rec["settings"] == first["settings"], path.name
+        assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
+        same = ("eval_seeds", "episodes", "layout_stream", "crop", "history", "n_points", "demos")
+        assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
+    for path in (REPO / "docs" / "results" / "test-s1").glob("*__expert.json"):     # the same episodes, again
+        rec, first = (json.loads(p.read_text()) for p in (path, REPO / "docs" / "results" / "test" / path.name))
+        assert rec["success_per_seed"] == first["success_per_seed"], path.name
+
+
 def test_the_test_set_at_another_training_seed_shares_its_demos_and_sets_the_seeds_side_by_side(tmp_path, capsys):
     tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "demos": 2, "episodes": 1,
             "eval_seeds": (0, 1), "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0}
