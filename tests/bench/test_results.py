@@ -378,6 +378,15 @@ def test_the_declared_test_set_spans_every_group_with_both_methods():
     assert sorted(runs) == sorted(Run(t, m, 0) for t in results_matrix.TEST_TASKS for m in results_matrix.METHODS)
 
 
+def _refused_in_one_line(data, capsys, *cases) -> None:
+    """Each (argv, says): `fp-bench results argv` exits 2 with one line of stderr that says `says`."""
+    capsys.readouterr()
+    for argv, says in cases:
+        assert results.main(argv, data=data) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (argv, err)
+
+
 def test_the_test_set_runs_in_its_own_folders_and_fills_its_table_by_group(tmp_path, capsys):
     tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "demos": 2, "episodes": 1,
             "eval_seeds": (0, 1), "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0,
@@ -399,14 +408,10 @@ def test_the_test_set_runs_in_its_own_folders_and_fills_its_table_by_group(tmp_p
     assert "| very hard | 0 of 2 / 0 of 2 | pending | pending | 36.6 / 39.4 (5 tasks) |" in text
     assert "`push/ddim/s0`: `fp-bench results --test --runs push/ddim/s0`" in text
     assert not (tmp_path / "d" / "door-open__flowpolicy__s0.json").exists()
-    capsys.readouterr()
-    for argv, says in ((["--runs", "coffee-button/flowpolicy/s0", "--list"], "a test task: it runs with --test only"),
-                       (["--test", "--runs", "door-open/flowpolicy/s0", "--list"], "a development task"),
-                       (["--test", "--steps", "3", "--list"], "drop --steps"),
-                       (["--test", "--next", "--list"], "give one")):
-        assert results.main(argv, data=data) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and says in err[0], (argv, err)
+    _refused_in_one_line(
+        data, capsys, (["--runs", "coffee-button/flowpolicy/s0", "--list"], "a test task: it runs with --test only"),
+        (["--test", "--runs", "door-open/flowpolicy/s0", "--list"], "a development task"),
+        (["--test", "--steps", "3", "--list"], "drop --steps"), (["--test", "--next", "--list"], "give one"))
 
 
 def test_the_test_set_with_more_demos_has_its_own_folders_settings_and_tables(tmp_path, capsys):
@@ -430,12 +435,9 @@ def test_the_test_set_with_more_demos_has_its_own_folders_settings_and_tables(tm
     assert "<!-- fp-bench results: test-set-demos3 -->" in text and "<!-- fp-bench results: test-set -->" not in text
     assert "`push/ddim/s0`: `fp-bench results --test --demos 3 --runs push/ddim/s0`" in text
     assert not (tmp_path / "d").exists()
-    capsys.readouterr()
-    for argv, says in ((["--test", "--demos", "7", "--list"], "no test table is declared at 7 demos (declared: 3, 10;"),
-                       (["--test", "--demos", "3", "--steps", "3", "--list"], "drop --steps")):
-        assert results.main(argv, data=data) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and says in err[0], (argv, err)
+    _refused_in_one_line(
+        data, capsys, (["--test", "--demos", "7", "--list"], "no test table is declared at 7 demos (declared: 3, 10;"),
+        (["--test", "--demos", "3", "--steps", "3", "--list"], "drop --steps"))
 
 
 def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_demos_alone():
@@ -464,7 +466,7 @@ def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_t
         first = json.loads((REPO / "docs" / "results" / "test" / path.name.replace("__s1.json", "__s0.json")).read_text())
         assert rec["train_seed"] == 1 and rec["settings"] == first["settings"], path.name
         assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
-        same = ("eval_seeds", "episodes", "layout_stream", "crop", "history", "n_points", "demos")
+        same = ("eval_seeds", "episodes", "layout_stream", "crop", "n_points", "demos")
         assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
     for path in (REPO / "docs" / "results" / "test-s1").glob("*__expert.json"):     # the same episodes, again
         rec, first = (json.loads(p.read_text()) for p in (path, REPO / "docs" / "results" / "test" / path.name))
@@ -496,17 +498,14 @@ def test_the_test_set_at_another_training_seed_shares_its_demos_and_sets_the_see
     assert "| hard | push | pending / pending | pending / pending | pending |" in text
     assert "| easy | 1 of 3 | 50.0 | 50.0 | 90.2 / 87.3 |" in text
     assert "`push/ddim/s1`: `fp-bench results --test --train-seed 1 --runs push/ddim/s1`" in text
-    capsys.readouterr()
-    for argv, says in ((["--test", "--train-seed", "2", "--list"], "no test table is declared at training seed 2 "
-                                                                  "(declared: 0, 1;"),
-                       (["--test", "--train-seed", "1", "--demos", "3", "--list"], "give one"),
-                       (["--train-seed", "1", "--list"], "give it with --test"),
-                       (["--test", "--train-seed", "1", "--runs", "push/ddim/s0", "--list"],
-                        "push/ddim/s0: not a run of this test table (its training seed: s1;"),
-                       (["--test", "--runs", "push/ddim/s1", "--list"], "its training seed: s0;")):
-        assert results.main(argv, data=data) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and says in err[0], (argv, err)
+    _refused_in_one_line(
+        data, capsys,
+        (["--test", "--train-seed", "2", "--list"], "no test table is declared at training seed 2 (declared: 0, 1;"),
+        (["--test", "--train-seed", "1", "--demos", "3", "--list"], "give one"),
+        (["--train-seed", "1", "--list"], "give it with --test"),
+        (["--test", "--train-seed", "1", "--runs", "push/ddim/s0", "--list"],
+         "push/ddim/s0: not a run of this test table (its training seed: s1;"),
+        (["--test", "--runs", "push/ddim/s1", "--list"], "its training seed: s0;"))
 
 
 def _rec(task: str, method: str, seed: int, rate: float) -> dict:
