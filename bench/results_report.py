@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from flowpolicy.policy.cpu_units import BF16_UNITS
+
 from .results_stages import FLOW_FIELDS, ResultsError, read_json
 
 NAMES = {"flowpolicy": "FlowPolicy (one-step)", "ddim": "DDIM baseline", "expert": "scripted expert"}
@@ -281,7 +283,22 @@ def test_table(runs: dict, experts: dict, groups: dict[str, str], paper: dict[st
         if every.get(m):
             out.append(f"\nTest-set mean of {NAMES[m]} over {len(every[m])} of {len(groups)} task(s): "
                        f"**{100 * np.mean(every[m]):.1f}%**")
+    if runs:
+        out.append("\n" + trained_on(runs.values()))
     return out
+
+
+def trained_on(recs) -> str:
+    """Which machines trained the runs, from each record's `machine`: cpu id, its bf16 units, how many runs and
+    their training minutes; training minutes depend on the machine, and one table's runs may span several."""
+    minutes: dict[tuple[str, str], list[float]] = {}
+    for rec in recs:
+        m = rec.get("machine") or {}
+        units = ", ".join(u for u in m.get("cpu_flags", ()) if u in BF16_UNITS) or "no bf16 units"
+        minutes.setdefault((m.get("cpu_id") or "unknown", units), []).append(rec["train_seconds"] / 60)
+    parts = [f"{cpu} ({units}) {len(xs)} run(s), {min(xs):.1f} to {max(xs):.1f} min"
+             for (cpu, units), xs in sorted(minutes.items())]
+    return "Trained on (cpu id, its bf16 units): " + "; ".join(parts) + "."
 
 
 def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[str, str],

@@ -535,6 +535,16 @@ def test_the_seeds_table_averages_the_seeds_and_gives_the_gap_with_its_standard_
     assert "DDIM baseline, seed s0 to s1 on the same task: median move 10.0 points, largest 20.0 (2 task(s))." in text
 
 
+@pytest.mark.unit
+def test_the_test_table_names_the_machines_that_trained_its_runs():
+    amd = {"cpu_id": "26-2-1", "cpu_flags": ["avx2", "avx512_vnni", "avx512_bf16"]}
+    old = {"cpu_id": "6-106-6", "cpu_flags": ["avx2", "avx512_vnni"]}
+    recs = [{"train_seconds": s, "machine": m} for s, m in ((600, amd), (492, amd), (1272, old), (1476, old), (60, {}))]
+    assert results_report.trained_on(recs) == (
+        "Trained on (cpu id, its bf16 units): 26-2-1 (avx512_bf16) 2 run(s), 8.2 to 10.0 min; "
+        "6-106-6 (no bf16 units) 2 run(s), 21.2 to 24.6 min; unknown (no bf16 units) 1 run(s), 1.0 to 1.0 min.")
+
+
 def test_the_declared_second_seed_differs_from_the_test_set_in_its_training_seed_alone():
     more = results_matrix.TEST_MORE_SEEDS[1]
     assert more["settings"] == results_matrix.TEST["settings"] and more["work"] == results_matrix.TEST["work"]
