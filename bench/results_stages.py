@@ -208,9 +208,10 @@ def differences(header: dict, train: list[str]) -> str:
     a, prov, tc = build_parser().parse_args(train), header["provenance"], header["provenance"]["train"]
     had = {"method": header.get("method"), "preset": header["config"].get("preset"), "steps": prov.get("steps"),
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed"),
-           "precision": tc.get("precision", "fp32")}
+           "precision": tc.get("precision", "fp32"), "augment_shift": tc.get("augment_shift", 0.0)}
     want = {"method": a.method, "preset": a.preset, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
-            "warmup": min(a.warmup, a.steps), "seed": a.seed, "precision": a.precision}
+            "warmup": min(a.warmup, a.steps), "seed": a.seed, "precision": a.precision,
+            "augment_shift": a.augment_shift}
     if a.method == "flowpolicy":             # DDIM has no consistency pairs
         had.update(flow_settings(header["config"]))
         want.update({k: getattr(a, k) for k in FLOW_FIELDS})

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from .checkpoint import save_checkpoint
+from .augment import check_state_xyz, shift_scene
 from .config import PolicyConfig
 from .dataset import ReplayData
 from .ema import EMA
@@ -49,6 +50,10 @@ class TrainConfig:
     # "reference": autograd through every point, stock convolutions and AdamW, for fp-bench train's
     # side-by-side figure; "fast" computes the same gradients for less (docs/training.md).
     kernels: str = "fast"
+    # Each training window's cloud and state positions move by one random horizontal offset of up to this many
+    # metres (0: off); state_xyz names the state dims that hold world-frame x, y, z (policy/augment.py).
+    augment_shift: float = 0.0
+    state_xyz: tuple[tuple[int, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -62,6 +67,11 @@ class TrainConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if self.warmup_steps < 0 or self.val_episodes < 0:
             raise ValueError("warmup_steps and val_episodes must be >= 0")
+        if not self.augment_shift >= 0:
+            raise ValueError(f"augment_shift must be >= 0 metres, got {self.augment_shift}")
+        if self.augment_shift > 0 and not self.state_xyz:
+            raise ValueError("augment_shift needs state_xyz: which state dims are world-frame positions, which "
+                             "move with the cloud")
 
 
 @dataclass
@@ -137,6 +147,7 @@ def train(
     torch.manual_seed(tc.seed)
     g = torch.Generator().manual_seed(tc.seed)
     train_eps, val_eps = split_episodes(data.n_episodes, tc.val_episodes)
+    state_xyz = check_state_xyz(tc.state_xyz, config.spec.state_dim)
     windows = Windows(data, config, train_eps)
     val = Windows(data, config, val_eps) if val_eps else None
 
@@ -182,8 +193,11 @@ def train(
     t0 = time.perf_counter() - elapsed
     while step < tc.steps:
         rows = _batch_rows(step, len(windows), tc.batch_size, tc.seed)
+        points, agent_pos, action = windows.batch(rows, device)
+        if tc.augment_shift > 0:
+            points, agent_pos = shift_scene(points, agent_pos, tc.augment_shift, state_xyz, g)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.precision == "bf16-autocast"):
-            terms = policy.compute_loss(*windows.batch(rows, device), generator=g, ema_policy=ema.model)
+            terms = policy.compute_loss(points, agent_pos, action, generator=g, ema_policy=ema.model)
         opt.zero_grad(set_to_none=True)
         terms.loss.backward()
         opt.step(); sched.step(); ema.update(policy)

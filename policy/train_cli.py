@@ -11,6 +11,7 @@ import torch
 from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
+from .augment import check_state_xyz
 from .config import (DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, PolicySpec,
                      make_config)
 from .cpu_units import bf16_emulated
@@ -93,9 +94,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="fp32", choices=FP_TRAIN_PRECISIONS,
                    help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
                         "with AMX or AVX512-BF16 (values, gradients, weights and optimizer state stay fp32)")
+    p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
+                   help="move each training window's cloud and state positions by one random horizontal offset "
+                        "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
+                        "fp-collect writes for Metaworld)")
     p.add_argument("--resume", action="store_true", help="continue from <out>.state if present")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def state_xyz_of(data, path: str) -> tuple:
+    """The dataset's state_xyz attribute (state dims holding world-frame x, y, z), ValueError if it has none."""
+    if not data.attrs.get("state_xyz"):
+        raise ValueError(f"{path}: --augment-shift needs to know which state dims are world-frame positions, and "
+                         f"this dataset's attrs have no state_xyz (fp-collect writes it for Metaworld tasks: "
+                         f"collect the demos again)")
+    return check_state_xyz(data.attrs["state_xyz"], data.data["state"].shape[1])
 
 
 def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | None = None,
@@ -129,9 +143,11 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
             train_eps, _ = split_episodes(data.n_episodes, args.val_episodes)
             n_windows = len(window_indices(data.episode_ends, config.spec, train_eps))
             steps = epochs * max(1, n_windows // max(1, min(batch_size, n_windows)))
+        state_xyz = state_xyz_of(data, args.data) if args.augment_shift > 0 else ()
         tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(warmup, steps),
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
-                         val_episodes=args.val_episodes, device=resolve_device(args.device), precision=args.precision)
+                         val_episodes=args.val_episodes, device=resolve_device(args.device), precision=args.precision,
+                         augment_shift=args.augment_shift, state_xyz=state_xyz)
     except (DatasetError, ValueError) as e:
         return fail("fp-train", str(e))
     if tc.precision == "bf16" and tc.device == "cpu" and bf16_emulated():

@@ -101,6 +101,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs: Ob
         "seed": seed, "source": "scripted expert (metaworld.policies)",
         "action": "executed action: the expert's output clipped to [-1, 1]",
         "state": "hand xyz + rightEndEffector xyz + leftEndEffector xyz (9)",
+        "state_xyz": [list(t) for t in env.state_xyz],
         "max_steps": steps, "min_success_steps": min_success_steps,
         "layouts": {"stream": "demo", "stream_id": LAYOUTS["demo"],
                     "rule": "layout_seed = SeedSequence([stream_id, seed, index]).generate_state(1)[0] >> 1"},

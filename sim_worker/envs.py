@@ -28,6 +28,9 @@ class SimEnv:
     action_dim: int
     state_dim: int
     has_expert: bool = False
+    # (x, y, z) state dims of each world-frame position in the state: fp-train --augment-shift moves them with
+    # the cloud; none for a state of joint angles (Adroit).
+    state_xyz: tuple[tuple[int, int, int], ...] = ()
 
     def reset(self, layout_seed: int) -> None:
         """Reset to the object/goal layout determined by ``layout_seed`` alone."""

@@ -22,6 +22,7 @@ class MetaworldEnv(SimEnv):
     has_expert = True
     state_dim = 9
     action_dim = 4
+    state_xyz = ((0, 1, 2), (3, 4, 5), (6, 7, 8))   # every state dim is a world-frame position
 
     def __init__(self, task: Task, max_steps: int | None = None):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE

@@ -83,6 +83,8 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     assert "pair_limit end != segment" in capsys.readouterr().err
     assert probe.main(_args(root) + ["--", *TINY, "--alpha", "0.01"]) == 2   # another velocity-term weight
     assert "alpha 1e-05 != 0.01" in capsys.readouterr().err
+    assert probe.main(_args(root) + ["--", *TINY, "--augment-shift", "0.02"]) == 2   # moved training scenes
+    assert "augment_shift 0.0 != 0.02" in capsys.readouterr().err
     assert ckpt.stat().st_mtime_ns == before
 
 
@@ -118,6 +120,8 @@ def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     assert "| 0.05, predicts the sample, 1 segment, pairs within their segment |" in probe_table([rec])[-1]
     assert "| 0.05, 3 segments, pairs within their segment |" in probe_table([{**rec, "num_segments": 3,
                                                                               "prediction": "velocity"}])[-1]
+    assert rec["augment_shift"] == 0.0 and ", shift" not in probe_table([rec])[-1]
+    assert probe_table([{**rec, "augment_shift": 0.02}])[-1].endswith(" min, shift 2 cm |")
     assert "| 0.05, alpha 0.01 |" in probe_table([{**rec, "alpha": 0.01, "prediction": "velocity", "num_segments": 2,
                                                    "pair_limit": "end"}])[-1]
 

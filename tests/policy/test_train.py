@@ -242,3 +242,37 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_and_still_trains(toy, tmp_path, 
     assert ("no AVX512-BF16 or AMX-BF16 units" in err) == emulated
     assert train_cli.main(argv + ["--out", str(tmp_path / "f.pt")]) == 0       # fp32: nothing to warn about
     assert "AMX" not in capsys.readouterr().err
+
+
+def _with_state_xyz(path, state_xyz):
+    zarr.open_group(str(path), mode="r+").attrs["state_xyz"] = state_xyz
+    return path
+
+
+def test_fp_train_augment_shift_trains_on_moved_scenes_and_records_it(tmp_path, capsys):
+    toy = _with_state_xyz(make_toy_dataset(tmp_path / "toy.zarr", episodes=3, length=20, n_points=32),
+                          [[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    base = ["--data", str(toy), "--preset", "tiny", "--steps", "6", "--batch-size", "8", "--no-progress"]
+    assert train_cli.main([*base, "--out", str(tmp_path / "plain.pt")]) == 0
+    assert train_cli.main([*base, "--out", str(tmp_path / "shift.pt"), "--augment-shift", "0.02"]) == 0
+    plain, shift = load_checkpoint(tmp_path / "plain.pt"), load_checkpoint(tmp_path / "shift.pt")
+    assert plain.provenance["train"]["augment_shift"] == 0.0
+    assert shift.provenance["train"]["augment_shift"] == 0.02
+    assert shift.provenance["train"]["state_xyz"] == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
+    wp, ws = plain.raw_state, shift.raw_state
+    assert any(not torch.equal(wp[k], ws[k]) for k in wp)            # the moved scenes changed the updates
+
+
+def test_fp_train_augment_shift_bad_inputs(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--augment-shift", "0.02"]) == 2
+    err = capsys.readouterr().err
+    assert "no state_xyz" in err and "collect the demos again" in err and len(err.strip().splitlines()) == 1
+    bad = _with_state_xyz(make_toy_dataset(tmp_path / "bad.zarr", episodes=2, length=10, n_points=16), [[0, 1, 9]])
+    assert train_cli.main(["--data", str(bad), "--out", str(out), "--augment-shift", "0.02"]) == 2
+    assert "below 9" in capsys.readouterr().err
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--augment-shift", "-0.01"]) == 2
+    assert ">= 0 metres" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="needs state_xyz"):
+        TrainConfig(augment_shift=0.01)

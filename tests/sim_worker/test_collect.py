@@ -38,6 +38,7 @@ def test_expert_episode_becomes_a_valid_dataset(tmp_path):
     assert a["observation"]["n_points"] == 512 and a["seed"] == 0 and "mujoco" in a["versions"]
     assert a["layouts"]["stream"] == "demo" and a["layouts"]["kept_indices"] == [0]
     assert a["layouts"]["first_success_steps"][0] < 95
+    assert a["state_xyz"] == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]     # what fp-train --augment-shift moves
 
 
 def test_failed_episodes_are_not_kept(tmp_path):
