@@ -8,6 +8,7 @@
     fp-bench results --test               # the test set (TEST in bench/results_matrix.py): the test-set table
     fp-bench results --test --demos 20    # the test set with 20 demos (TEST_MORE_DEMOS): its own table beside it
     fp-bench results --test --train-seed 1  # a second training seed (TEST_MORE_SEEDS): its table, seeds side by side
+    fp-bench results --test --recipe shift2cm  # the test set at a later recipe (TEST_MORE_RECIPES): its own table
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
 resumes after an interruption, on another day or another machine):
@@ -75,6 +76,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
                    "test tasks, never tuned on; its own folders and settings, the report's test-set table")
     p.add_argument("--train-seed", type=int, metavar="N",
                    help="with --test: the test table of training seed N (TEST_MORE_SEEDS; default 0, TEST's)")
+    p.add_argument("--recipe", metavar="NAME",
+                   help="with --test: the test table at the recipe declared under NAME (TEST_MORE_RECIPES)")
     p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
     p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
     p.add_argument("--report", help=f"report whose tables to rebuild (default {REPORT})")
@@ -119,7 +122,15 @@ def matrix(args, data=results_matrix) -> Matrix:
 
 def declared_test(args, data) -> tuple[dict, str]:
     """-> the test table that --test (with --demos N: the one declared at N demos; with --train-seed N: the one
-    declared at training seed N) names, and its command."""
+    declared at training seed N; with --recipe NAME: the one declared at that recipe) names, and its command."""
+    if args.recipe is not None:
+        more = getattr(data, "TEST_MORE_RECIPES", {})
+        if args.train_seed or (args.demos is not None and args.demos != data.SETTINGS["demos"]):
+            raise ValueError("--recipe and --demos / --train-seed name different test tables; give one")
+        if args.recipe not in more:
+            raise ValueError(f"no test table is declared at recipe {args.recipe!r} (declared: "
+                             f"{', '.join(sorted(more)) or 'none'}; TEST_MORE_RECIPES in bench/results_matrix.py)")
+        return more[args.recipe], f"{PROG} --test --recipe {args.recipe}"
     if args.train_seed:
         more = getattr(data, "TEST_MORE_SEEDS", {})
         if args.demos is not None and args.demos != data.SETTINGS["demos"]:
@@ -277,8 +288,9 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
     try:
         m = matrix(args, data)
         runs = list(dict.fromkeys(parse_run(r, data) for r in args.runs)) if args.runs else list(m.runs)
-        if args.train_seed is not None and not args.test:
-            raise ValueError("--train-seed names a test table; give it with --test")
+        if (args.train_seed is not None or args.recipe is not None) and not args.test:
+            raise ValueError(f"{'--train-seed' if args.recipe is None else '--recipe'} names a test table; "
+                             "give it with --test")
         strays = [r.label for r in runs if (r.task in data.TEST_TASKS) != args.test]
         if strays:
             raise ValueError(f"{strays[0]}: " + ("a development task; the test set (--test) runs test tasks only"

@@ -37,6 +37,7 @@ SETTINGS = {
     "rollout_episodes": 10,     # simulator episodes at each eval point (the paper's top-5 figure); 0: none
     "delta_t": 0.25,            # FlowPolicy's consistency time gap (DDIM ignores it)
     "precision": "fp32",        # fp-train --precision (bf16: the encoder's arg-max search in bfloat16)
+    "augment_shift": 0.0,       # fp-train --augment-shift (metres; 0: off)
 }
 
 # TASK/METHOD/sSEED, in priority order: a session that runs out of time leaves the tail pending and a later
@@ -108,4 +109,19 @@ TEST_MORE_SEEDS = {
     1: {"work": TEST["work"], "folder": "test-s1", "tables": "-s1", "settings": TEST["settings"],
         "beside": TEST["folder"],
         "runs": tuple(f"{task}/{method}/s1" for task in _SEED_ORDER for method in METHODS)},
+}
+
+
+# The test set again at a recipe chosen later on development tasks, beside the declared tables and never in their
+# place, by name (docs/RESULTS.md, "Moving the whole scene in training", whose rule chose it before any of its runs):
+# TEST's tasks, demo seed and evaluation episodes at TEST's settings plus its own. Its own folders (its demos are
+# collected again, with the state_xyz the shift needs; they hash the same as TEST's). `fp-bench results --test
+# --recipe NAME` runs it. Task by task, both methods each, the groups below the paper's figure first (medium,
+# then easy); the order only says which runs a short session makes first.
+_RECIPE_ORDER = ("sweep-into", "peg-insert-side", "basketball", "dial-turn", "window-open", "coffee-button",
+                 "push", "pick-place", "stick-pull", "shelf-place")
+TEST_MORE_RECIPES = {
+    "shift2cm": {"work": "runs/results-test-shift2cm", "folder": "test-shift2cm", "tables": "-shift2cm",
+                 "settings": {**TEST["settings"], "augment_shift": 0.02},
+                 "runs": tuple(f"{task}/{method}/s0" for task in _RECIPE_ORDER for method in METHODS)},
 }

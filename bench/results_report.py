@@ -229,7 +229,9 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-pending": "Pending test runs", "test-set-demos20": "The test set with 20 demos",
           "test-pending-demos20": "Pending runs of the test set with 20 demos",
           "test-set-s1": "The test set at training seed 1", "test-pending-s1": "Pending runs at training seed 1",
-          "test-seeds-s1": "The test set's two training seeds side by side"}
+          "test-seeds-s1": "The test set's two training seeds side by side",
+          "test-set-shift2cm": "The test set with the scene shift of 2 cm",
+          "test-pending-shift2cm": "Pending runs of the test set with the scene shift"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:

@@ -61,12 +61,23 @@ def _check(s) -> None:
     from flowpolicy.policy.train import FP_TRAIN_PRECISIONS
     if s.precision not in FP_TRAIN_PRECISIONS:
         raise ValueError(f"bad settings: precision {s.precision!r} ({' or '.join(FP_TRAIN_PRECISIONS)})")
+    if not s.augment_shift >= 0:
+        raise ValueError(f"bad settings: augment_shift {s.augment_shift} (metres, >= 0)")
 
 
 # What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.
 Settings = make_dataclass("Settings", [(k, type(v)) for k, v in results_matrix.SETTINGS.items()], frozen=True,
                           namespace={"__post_init__": _check,
                                      "to_dict": lambda s: {**asdict(s), "eval_seeds": list(s.eval_seeds)}})
+
+
+# Settings a record made before the field existed was run with.
+ADDED_LATER = {"precision": "fp32", "augment_shift": 0.0}
+
+
+def record_settings(rec: dict) -> dict:
+    """A result record's settings, with the fields added after it was written at the value it ran with."""
+    return {**ADDED_LATER, **rec["settings"]}
 
 
 @dataclass(frozen=True)
@@ -110,7 +121,8 @@ def train_argv(run: Run, s: Settings, data: Path, ckpt: Path) -> list[str]:
             "--val-episodes", "1", "--eval-every", str(s.eval_every), "--threads", str(s.threads), "--lr", f"{s.lr:g}",
             "--warmup", str(s.warmup), "--no-progress", "--resume", *(rollouts if s.rollout_episodes else []),
             *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else []),
-            *(["--precision", s.precision] if s.precision != "fp32" else [])]
+            *(["--precision", s.precision] if s.precision != "fp32" else []),
+            *(["--augment-shift", f"{s.augment_shift:g}"] if s.augment_shift else [])]
 
 
 def eval_argv(run: Run, s: Settings, ckpt: Path, out: Path) -> list[str]:

@@ -16,8 +16,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .checkpoint import save_checkpoint
 from .augment import check_state_xyz, shift_scene
+from .checkpoint import save_checkpoint
 from .config import PolicyConfig
 from .dataset import ReplayData
 from .ema import EMA

@@ -20,7 +20,7 @@ import pytest
 
 from flowpolicy.bench import results, results_matrix, results_report, results_stages
 from flowpolicy.bench.results import project_commands, run_lock
-from flowpolicy.bench.results_stages import EXPERT, Run, Settings, parse_run
+from flowpolicy.bench.results_stages import EXPERT, Run, Settings, parse_run, record_settings
 from flowpolicy.sim_worker.observation import ObsConfig
 from tests.helpers import make_toy_dataset
 
@@ -54,8 +54,10 @@ class Fakes(dict):
     @staticmethod
     def collect(argv):
         task = _value(argv, "--task")
-        make_toy_dataset(_value(argv, "--out"), episodes=int(_value(argv, "--episodes")), length=20, n_points=64,
-                         task=task, observation=ObsConfig.for_task(task, n_points=64).to_dict())
+        out = make_toy_dataset(_value(argv, "--out"), episodes=int(_value(argv, "--episodes")), length=20, n_points=64,
+                               task=task, observation=ObsConfig.for_task(task, n_points=64).to_dict())
+        import zarr
+        zarr.open_group(str(out), mode="r+").attrs["state_xyz"] = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]   # as fp-collect
         return 0
 
     @staticmethod
@@ -182,7 +184,8 @@ def test_a_checkpoint_from_other_settings_is_refused_in_one_line(pipeline, tmp_p
     src = pipeline / "work" / "door-open" / "flowpolicy-s0.pt"
     (tmp_path / "work" / "door-open" / "flowpolicy-s0.pt").write_bytes(src.read_bytes())
     for flags, says in ((["--lr", "3e-4"], "lr 0.001 != 0.0003"), (["--delta-t", "0.1"], "delta_t 0.25 != 0.1"),
-                        (["--batch-size", "4"], "batch_size 8 != 4"), (["--precision", "bf16"], "precision fp32 != bf16")):
+                        (["--batch-size", "4"], "batch_size 8 != 4"), (["--precision", "bf16"], "precision fp32 != bf16"),
+                        (["--augment-shift", "0.01"], "augment_shift 0.0 != 0.01")):
         assert results.main(_args(tmp_path, "--runs", RUN, *flags), commands=Fakes()) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "trained with other settings" in err[0] and says in err[0]
@@ -296,7 +299,7 @@ def test_the_committed_test_set_tables_are_what_its_jsons_give(tmp_path):
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
     for path in (REPO / "docs" / "results" / "test").glob("*__s*.json"):
         rec = json.loads(path.read_text())
-        assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
+        assert record_settings(rec) == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
 
 
 def test_committed_records_were_made_with_the_declared_settings():
@@ -304,8 +307,8 @@ def test_committed_records_were_made_with_the_declared_settings():
     declared = {parse_run(r) for r in results_matrix.RUNS}
     assert declared == {(x["task"], x["method"], x["train_seed"]) for x in recs}
     for rec in recs:
-        # records written before the precision setting existed were trained in fp32
-        assert {"precision": "fp32", **rec["settings"]} == Settings(**results_matrix.SETTINGS).to_dict(), \
+        # records written before the precision and shift settings existed were trained in fp32, unshifted
+        assert record_settings(rec) == Settings(**results_matrix.SETTINGS).to_dict(), \
             (rec["task"], rec["method"])
     assert {parse_run(r) for r in results_matrix.SHIPPED} <= declared and len(declared) == len(results_matrix.RUNS)
 
@@ -440,6 +443,47 @@ def test_the_test_set_with_more_demos_has_its_own_folders_settings_and_tables(tm
         (["--test", "--demos", "3", "--steps", "3", "--list"], "drop --steps"))
 
 
+def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(tmp_path, capsys):
+    tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "episodes": 1, "eval_seeds": (0, 1),
+            "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0, "demos": 2}
+    report = tmp_path / "R.md"
+    data = _data()
+    data.TEST = {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d"), "report": str(report),
+                 "settings": tiny, "runs": ("coffee-button/flowpolicy/s0",)}
+    data.TEST_MORE_RECIPES = {"shift1cm": {"work": str(tmp_path / "w1"), "folder": str(tmp_path / "d1"),
+                                           "report": str(report), "tables": "-shift1cm",
+                                           "settings": {**tiny, "augment_shift": 0.01},
+                                           "runs": ("coffee-button/flowpolicy/s0", "push/ddim/s0")}}
+    m = results.matrix(results.build_parser(data).parse_args(["--test", "--recipe", "shift1cm"]), data)
+    assert (m.settings.augment_shift, m.work, m.docs, m.tables) == (0.01, tmp_path / "w1", tmp_path / "d1", "-shift1cm")
+    assert results.matrix(results.build_parser(data).parse_args(["--test"]), data).settings.augment_shift == 0.0
+    assert results.main(["--test", "--recipe", "shift1cm", "--runs", "coffee-button/flowpolicy/s0"],
+                        commands=Fakes(), data=data) == 0
+    rec = json.loads((tmp_path / "d1" / "coffee-button__flowpolicy__s0.json").read_text())
+    assert rec["settings"]["augment_shift"] == 0.01 and "--augment-shift 0.01" in rec["commands"]["train"]
+    ckpt = tmp_path / "w1" / "coffee-button" / "flowpolicy-s0.pt"
+    assert results_stages.read_header(ckpt)["provenance"]["train"]["augment_shift"] == 0.01   # what fp-train did
+    text = report.read_text()
+    assert "<!-- fp-bench results: test-set-shift1cm -->" in text and "<!-- fp-bench results: test-set -->" not in text
+    assert "`push/ddim/s0`: `fp-bench results --test --recipe shift1cm --runs push/ddim/s0`" in text
+    assert not (tmp_path / "d").exists()
+    _refused_in_one_line(
+        data, capsys,
+        (["--test", "--recipe", "shift9cm", "--list"], "no test table is declared at recipe 'shift9cm' (declared: shift1cm;"),
+        (["--recipe", "shift1cm", "--list"], "--recipe names a test table; give it with --test"),
+        (["--test", "--recipe", "shift1cm", "--train-seed", "1", "--list"], "name different test tables"),
+        (["--test", "--recipe", "shift1cm", "--augment-shift", "0.05", "--list"], "drop --augment-shift"))
+
+
+def test_the_declared_shift_recipe_differs_from_the_test_set_in_its_shift_alone():
+    more = results_matrix.TEST_MORE_RECIPES["shift2cm"]
+    assert more["settings"] == {**results_matrix.TEST["settings"], "augment_shift": 0.02}
+    assert sorted(more["runs"]) == sorted(results_matrix.TEST["runs"])
+    assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
+    with pytest.raises(ValueError, match="augment_shift -0.01"):
+        Settings(**{**results_matrix.SETTINGS, "augment_shift": -0.01})
+
+
 def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_demos_alone():
     more = results_matrix.TEST_MORE_DEMOS[20]
     assert more["settings"] == {**results_matrix.TEST["settings"], "demos": 20}
@@ -447,7 +491,7 @@ def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_de
     assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
 
 
-@pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"]])
+@pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"], ["--recipe", "shift2cm"]])
 def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give(tmp_path, table):
     report = tmp_path / "RESULTS.md"
     report.write_text((REPO / "docs" / "RESULTS.md").read_text())
@@ -457,14 +501,14 @@ def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
     for path in (REPO / m.docs).glob("*__s*.json"):
         rec = json.loads(path.read_text())
-        assert rec["settings"] == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
+        assert record_settings(rec) == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
 
 
 def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_training_seed_alone():
     for path in (REPO / "docs" / "results" / "test-s1").glob("*__s1.json"):
         rec = json.loads(path.read_text())
         first = json.loads((REPO / "docs" / "results" / "test" / path.name.replace("__s1.json", "__s0.json")).read_text())
-        assert rec["train_seed"] == 1 and rec["settings"] == first["settings"], path.name
+        assert rec["train_seed"] == 1 and record_settings(rec) == record_settings(first), path.name
         assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
         same = ("eval_seeds", "episodes", "layout_stream", "crop", "n_points", "demos")
         assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
@@ -543,6 +587,16 @@ def test_the_test_table_names_the_machines_that_trained_its_runs():
     assert results_report.trained_on(recs) == (
         "Trained on (cpu id, its bf16 units): 26-2-1 (avx512_bf16) 2 run(s), 8.2 to 10.0 min; "
         "6-106-6 (no bf16 units) 2 run(s), 21.2 to 24.6 min; unknown (no bf16 units) 1 run(s), 1.0 to 1.0 min.")
+
+
+def test_the_committed_shift_records_differ_from_the_first_seed_s_in_the_shift_alone():
+    for path in (REPO / "docs" / "results" / "test-shift2cm").glob("*__s0.json"):
+        rec = json.loads(path.read_text())
+        first = json.loads((REPO / "docs" / "results" / "test" / path.name).read_text())
+        assert record_settings(rec) == {**record_settings(first), "augment_shift": 0.02}, path.name
+        assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
+        same = ("eval_seeds", "episodes", "layout_stream", "crop", "n_points", "demos", "train_seed")
+        assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
 
 
 def test_the_declared_second_seed_differs_from_the_test_set_in_its_training_seed_alone():
