@@ -9,6 +9,7 @@
     fp-bench results --test --demos 20    # the test set with 20 demos (TEST_MORE_DEMOS): its own table beside it
     fp-bench results --test --train-seed 1  # a second training seed (TEST_MORE_SEEDS): its table, seeds side by side
     fp-bench results --test --recipe shift2cm  # the test set at a later recipe (TEST_MORE_RECIPES): its own table
+    fp-bench results --next --recipe shift2cm  # the development tasks at that recipe (NEXT_MORE_RECIPES)
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
 resumes after an interruption, on another day or another machine):
@@ -77,7 +78,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
     p.add_argument("--train-seed", type=int, metavar="N",
                    help="with --test: the test table of training seed N (TEST_MORE_SEEDS; default 0, TEST's)")
     p.add_argument("--recipe", metavar="NAME",
-                   help="with --test: the test table at the recipe declared under NAME (TEST_MORE_RECIPES)")
+                   help="with --test: the test table at the recipe declared under NAME (TEST_MORE_RECIPES); "
+                   "with --next: the development tasks at it (NEXT_MORE_RECIPES)")
     p.add_argument("--work", help=f"datasets, checkpoints, eval logs (default {WORK})")
     p.add_argument("--docs", help=f"result JSONs (default {DOCS})")
     p.add_argument("--report", help=f"report whose tables to rebuild (default {REPORT})")
@@ -113,6 +115,14 @@ def matrix(args, data=results_matrix) -> Matrix:
         given = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
         return Matrix(runs, replace(defaults, **given), Path(args.work or WORK), Path(args.docs or DOCS),
                       Path(args.report or REPORT), shipped(args, data))
+    if args.recipe is not None:
+        more = getattr(data, "NEXT_MORE_RECIPES", {})
+        if args.recipe not in more:
+            raise ValueError(f"no next matrix is declared at recipe {args.recipe!r} (declared: "
+                             f"{', '.join(sorted(more)) or 'none'}; NEXT_MORE_RECIPES in bench/results_matrix.py)")
+        decl = more[args.recipe]
+        return _own_matrix(args, decl, defaults, tuple(parse_run(r, data) for r in decl["runs"]),
+                           f"{PROG} --next --recipe {args.recipe}", "--next")
     if data.NEXT is None:
         raise ValueError("no next matrix is declared (NEXT in bench/results_matrix.py is None); "
                          "the declared matrix runs without --next")
@@ -288,9 +298,10 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
     try:
         m = matrix(args, data)
         runs = list(dict.fromkeys(parse_run(r, data) for r in args.runs)) if args.runs else list(m.runs)
-        if (args.train_seed is not None or args.recipe is not None) and not args.test:
-            raise ValueError(f"{'--train-seed' if args.recipe is None else '--recipe'} names a test table; "
-                             "give it with --test")
+        if args.train_seed is not None and not args.test:
+            raise ValueError("--train-seed names a test table; give it with --test")
+        if args.recipe is not None and not (args.test or args.next):
+            raise ValueError("--recipe names a test table or a next matrix; give it with --test or --next")
         strays = [r.label for r in runs if (r.task in data.TEST_TASKS) != args.test]
         if strays:
             raise ValueError(f"{strays[0]}: " + ("a development task; the test set (--test) runs test tasks only"

@@ -353,6 +353,36 @@ def test_the_declared_next_matrix_runs_development_tasks_at_the_test_recipe():
     assert {parse_run(r)[0] for r in nxt["runs"]} <= set(results_matrix.DEV_TASKS)
 
 
+def test_the_next_matrix_at_another_recipe_has_its_own_folders_and_settings(tmp_path, capsys):
+    data = _data(folder="dev", work=str(tmp_path / "w"), settings={"steps": 4000}, runs=("hammer/flowpolicy/s0",))
+    data.NEXT_MORE_RECIPES = {"shift1cm": {"folder": "dev-shift1cm", "work": str(tmp_path / "w1"),
+                                           "report": str(tmp_path / "R1.md"),
+                                           "settings": {"steps": 4000, "augment_shift": 0.01},
+                                           "runs": ("hammer/flowpolicy/s0", "hammer/ddim/s0")}}
+    m = results.matrix(results.build_parser(data).parse_args(["--next", "--recipe", "shift1cm"]), data)
+    assert (m.settings.steps, m.settings.augment_shift, m.work, m.docs, m.report) == \
+        (4000, 0.01, tmp_path / "w1", Path(results.DOCS) / "dev-shift1cm", tmp_path / "R1.md")
+    assert m.runs == (Run("hammer", "flowpolicy", 0), Run("hammer", "ddim", 0))
+    assert m.command == "fp-bench results --next --recipe shift1cm"
+    assert results.matrix(results.build_parser(data).parse_args(["--next"]), data).settings.augment_shift == 0.0
+    assert results.main(["--next", "--recipe", "shift1cm", "--list"], data=data) == 0
+    assert "hammer/ddim/s0" in capsys.readouterr().out
+    _refused_in_one_line(
+        data, capsys,
+        (["--next", "--recipe", "shift9cm", "--list"], "no next matrix is declared at recipe 'shift9cm' (declared: shift1cm;"),
+        (["--next", "--recipe", "shift1cm", "--augment-shift", "0.05", "--list"], "drop --augment-shift"),
+        (["--next", "--recipe", "shift1cm", "--runs", "push/flowpolicy/s0", "--list"], "a test task"),
+        (["--next", "--train-seed", "1", "--list"], "--train-seed names a test table; give it with --test"))
+
+
+def test_the_declared_development_shift_recipe_differs_from_next_in_its_shift_alone():
+    more, nxt = results_matrix.NEXT_MORE_RECIPES["shift2cm"], results_matrix.NEXT
+    assert more["settings"] == {**nxt["settings"], "augment_shift": 0.02}
+    assert more["settings"] == results_matrix.TEST_MORE_RECIPES["shift2cm"]["settings"]   # the test table's recipe
+    assert sorted(more["runs"]) == sorted(nxt["runs"])
+    assert more["folder"] != nxt["folder"] and more["work"] != nxt["work"] and more["report"] != nxt["report"]
+
+
 def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
     assert results.main(["--next", "--list"], data=_data()) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -470,7 +500,7 @@ def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(
     _refused_in_one_line(
         data, capsys,
         (["--test", "--recipe", "shift9cm", "--list"], "no test table is declared at recipe 'shift9cm' (declared: shift1cm;"),
-        (["--recipe", "shift1cm", "--list"], "--recipe names a test table; give it with --test"),
+        (["--recipe", "shift1cm", "--list"], "--recipe names a test table or a next matrix; give it with --test"),
         (["--test", "--recipe", "shift1cm", "--train-seed", "1", "--list"], "name different test tables"),
         (["--test", "--recipe", "shift1cm", "--augment-shift", "0.05", "--list"], "drop --augment-shift"))
 
