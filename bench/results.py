@@ -116,11 +116,7 @@ def matrix(args, data=results_matrix) -> Matrix:
         return Matrix(runs, replace(defaults, **given), Path(args.work or WORK), Path(args.docs or DOCS),
                       Path(args.report or REPORT), shipped(args, data))
     if args.recipe is not None:
-        more = getattr(data, "NEXT_MORE_RECIPES", {})
-        if args.recipe not in more:
-            raise ValueError(f"no next matrix is declared at recipe {args.recipe!r} (declared: "
-                             f"{', '.join(sorted(more)) or 'none'}; NEXT_MORE_RECIPES in bench/results_matrix.py)")
-        decl = more[args.recipe]
+        decl = declared_recipe(data, "NEXT_MORE_RECIPES", args.recipe, "next matrix")
         return _own_matrix(args, decl, defaults, tuple(parse_run(r, data) for r in decl["runs"]),
                            f"{PROG} --next --recipe {args.recipe}", "--next")
     if data.NEXT is None:
@@ -130,17 +126,23 @@ def matrix(args, data=results_matrix) -> Matrix:
     return _own_matrix(args, data.NEXT, defaults, own_runs, f"{PROG} --next", "--next")
 
 
+def declared_recipe(data, table: str, recipe: str, what: str) -> dict:
+    """The matrix declared under `recipe` in data.<table> (TEST_MORE_RECIPES or NEXT_MORE_RECIPES)."""
+    more = getattr(data, table, {})
+    if recipe not in more:
+        raise ValueError(f"no {what} is declared at recipe {recipe!r} (declared: "
+                         f"{', '.join(sorted(more)) or 'none'}; {table} in bench/results_matrix.py)")
+    return more[recipe]
+
+
 def declared_test(args, data) -> tuple[dict, str]:
     """-> the test table that --test (with --demos N: the one declared at N demos; with --train-seed N: the one
     declared at training seed N; with --recipe NAME: the one declared at that recipe) names, and its command."""
     if args.recipe is not None:
-        more = getattr(data, "TEST_MORE_RECIPES", {})
         if args.train_seed or (args.demos is not None and args.demos != data.SETTINGS["demos"]):
             raise ValueError("--recipe and --demos / --train-seed name different test tables; give one")
-        if args.recipe not in more:
-            raise ValueError(f"no test table is declared at recipe {args.recipe!r} (declared: "
-                             f"{', '.join(sorted(more)) or 'none'}; TEST_MORE_RECIPES in bench/results_matrix.py)")
-        return more[args.recipe], f"{PROG} --test --recipe {args.recipe}"
+        decl = declared_recipe(data, "TEST_MORE_RECIPES", args.recipe, "test table")
+        return decl, f"{PROG} --test --recipe {args.recipe}"
     if args.train_seed:
         more = getattr(data, "TEST_MORE_SEEDS", {})
         if args.demos is not None and args.demos != data.SETTINGS["demos"]:
