@@ -170,9 +170,9 @@ def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str,
     if given:
         raise ValueError(f"{flag} runs its matrix with its own folders and settings (bench/results_matrix.py); "
                          f"drop {' '.join(given)}")
-    beside = Path(DOCS) / decl["beside"] if "beside" in decl else None
+    beside, against = (Path(DOCS) / decl[k] if k in decl else None for k in ("beside", "against"))
     return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
-                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside)
+                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside, against)
 
 
 # The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
@@ -320,7 +320,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run_all(m, runs, commands or project_commands(), log, args.no_train_after)
         # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
         if args.test:
-            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside)
+            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside, m.against)
         else:
             build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
         log(f"report: {m.report}")

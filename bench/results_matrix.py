@@ -129,12 +129,13 @@ TEST_MORE_SEEDS = {
 # place, by name (docs/RESULTS.md, "Moving the whole scene in training", whose rule chose it before any of its runs):
 # TEST's tasks, demo seed and evaluation episodes at TEST's settings plus its own. Its own folders (its demos are
 # collected again, with the state_xyz the shift needs; they hash the same as TEST's). `fp-bench results --test
-# --recipe NAME` runs it. Task by task, both methods each, the groups below the paper's figure first (medium,
-# then easy); the order only says which runs a short session makes first.
+# --recipe NAME` runs it, and its report sets each task against the declared table ("against": TEST's records),
+# the figures its declared rule reads. Task by task, both methods each, the groups below the paper's figure first
+# (medium, then easy); the order only says which runs a short session makes first.
 _RECIPE_ORDER = ("sweep-into", "peg-insert-side", "basketball", "dial-turn", "window-open", "coffee-button",
                  "push", "pick-place", "stick-pull", "shelf-place")
 TEST_MORE_RECIPES = {
     "shift2cm": {"work": "runs/results-test-shift2cm", "folder": "test-shift2cm", "tables": "-shift2cm",
-                 "settings": {**TEST["settings"], "augment_shift": 0.02},
+                 "settings": {**TEST["settings"], "augment_shift": 0.02}, "against": TEST["folder"],
                  "runs": tuple(f"{task}/{method}/s0" for task in _RECIPE_ORDER for method in METHODS)},
 }

@@ -231,7 +231,8 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-set-s1": "The test set at training seed 1", "test-pending-s1": "Pending runs at training seed 1",
           "test-seeds-s1": "The test set's two training seeds side by side",
           "test-set-shift2cm": "The test set with the scene shift of 2 cm",
-          "test-pending-shift2cm": "Pending runs of the test set with the scene shift"}
+          "test-pending-shift2cm": "Pending runs of the test set with the scene shift",
+          "test-against-shift2cm": "The test set with and without the scene shift"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -357,12 +358,56 @@ def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[
     return out
 
 
+def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str]) -> list[str]:
+    """A test table at a later recipe set against the declared test table (the same training seed, demos and
+    evaluation episodes): per task each method's success in both and the change; then, over the tasks with both,
+    each method's change per task with its standard error, and the gap between the methods at the recipe with
+    its standard error, the figures its declared rule reads."""
+    import numpy as np
+
+    def rate(runs, task, m):
+        rec = next(iter(_of(runs, task, m)), None)
+        return None if rec is None else 100 * rec["success_mean"]
+
+    def cells(a, b):
+        pair = " / ".join("pending" if x is None else f"{x:.1f}" for x in (a, b))
+        return f"{pair} | " + ("pending" if a is None or b is None else f"{b - a:+.1f}")
+
+    def mean_se(xs):
+        se = f", standard error {np.std(xs, ddof=1) / np.sqrt(len(xs)):.1f}" if len(xs) > 1 else ""
+        return f"mean {np.mean(xs):+.1f} points{se} ({len(xs)} of {len(groups)} task(s))"
+
+    out = [f"| group | task | FlowPolicy test set / {recipe} % | change | DDIM test set / {recipe} % | change |",
+           "|---|---|---|---|---|---|"]
+    pairs: dict[str, list[tuple[float, float]]] = {"flowpolicy": [], "ddim": []}
+    gaps = []
+    for group in dict.fromkeys(groups.values()):
+        for task in [t for t, g in groups.items() if g == group]:
+            r = {m: (rate(first, task, m), rate(second, task, m)) for m in ("flowpolicy", "ddim")}
+            for m, (a, b) in r.items():
+                if a is not None and b is not None:
+                    pairs[m].append((a, b))
+            if r["flowpolicy"][1] is not None and r["ddim"][1] is not None:
+                gaps.append(r["flowpolicy"][1] - r["ddim"][1])
+            out.append(f"| {group} | {task} | {cells(*r['flowpolicy'])} | {cells(*r['ddim'])} |")
+    for m, got in pairs.items():
+        if got:
+            out.append(f"\n{NAMES[m]}, {recipe} minus the test set per task: {mean_se([b - a for a, b in got])}; "
+                       f"means over those tasks {np.mean([a for a, _ in got]):.1f}% and "
+                       f"**{np.mean([b for _, b in got]):.1f}%**.")
+    if gaps:
+        out.append(f"\nAt {recipe}, FlowPolicy minus DDIM per task: {mean_se(gaps)}.")
+    return out
+
+
 def build_test(report: Path, docs: Path, declared: list, command: str, data, suffix: str = "",
-               beside: Path | None = None) -> Path:
+               beside: Path | None = None, against: Path | None = None) -> Path:
     """Rewrites the test-set tables of `report` from <docs>/*.json (the test matrix's records): the table by
     group, and the test runs still pending with the `command` that runs them; `suffix`: their markers' suffix
     (test-set<suffix>, test-pending<suffix>), for a second test table beside the first; `beside`: the records of
-    the same recipe at another training seed, set side by side with these in the table test-seeds<suffix>."""
+    the same recipe at another training seed, set side by side with these in the table test-seeds<suffix>;
+    `against`: the declared test table's records, which these (a later recipe's) are set against in the table
+    test-against<suffix>."""
     runs, experts = load_results(docs) if docs.is_dir() else ({}, {})
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
     tables = {f"test-set{suffix}": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
@@ -371,6 +416,9 @@ def build_test(report: Path, docs: Path, declared: list, command: str, data, suf
         first = load_results(beside)[0] if beside.is_dir() else {}
         seeds = (min((r[2] for r in first), default=0), declared[0][2])
         tables[f"test-seeds{suffix}"] = seeds_table(first, runs, seeds, data.TEST_TASKS, data.PAPER_GROUPS)
+    if against is not None:
+        first = load_results(against)[0] if against.is_dir() else {}
+        tables[f"test-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), data.TEST_TASKS)
     return _rewrite(report, tables)
 
 

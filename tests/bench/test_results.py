@@ -482,7 +482,7 @@ def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(
                  "settings": tiny, "runs": ("coffee-button/flowpolicy/s0",)}
     data.TEST_MORE_RECIPES = {"shift1cm": {"work": str(tmp_path / "w1"), "folder": str(tmp_path / "d1"),
                                            "report": str(report), "tables": "-shift1cm",
-                                           "settings": {**tiny, "augment_shift": 0.01},
+                                           "settings": {**tiny, "augment_shift": 0.01}, "against": str(tmp_path / "d"),
                                            "runs": ("coffee-button/flowpolicy/s0", "push/ddim/s0")}}
     m = results.matrix(results.build_parser(data).parse_args(["--test", "--recipe", "shift1cm"]), data)
     assert (m.settings.augment_shift, m.work, m.docs, m.tables) == (0.01, tmp_path / "w1", tmp_path / "d1", "-shift1cm")
@@ -495,6 +495,8 @@ def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(
     assert results_stages.read_header(ckpt)["provenance"]["train"]["augment_shift"] == 0.01   # what fp-train did
     text = report.read_text()
     assert "<!-- fp-bench results: test-set-shift1cm -->" in text and "<!-- fp-bench results: test-set -->" not in text
+    assert "<!-- fp-bench results: test-against-shift1cm -->" in text
+    assert "| easy | coffee-button | pending / 50.0 | pending |" in text       # against the (unrun) declared table
     assert "`push/ddim/s0`: `fp-bench results --test --recipe shift1cm --runs push/ddim/s0`" in text
     assert not (tmp_path / "d").exists()
     _refused_in_one_line(
@@ -510,6 +512,7 @@ def test_the_declared_shift_recipe_differs_from_the_test_set_in_its_shift_alone(
     assert more["settings"] == {**results_matrix.TEST["settings"], "augment_shift": 0.02}
     assert sorted(more["runs"]) == sorted(results_matrix.TEST["runs"])
     assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
+    assert more["against"] == results_matrix.TEST["folder"]         # its report reads each task against TEST's
     with pytest.raises(ValueError, match="augment_shift -0.01"):
         Settings(**{**results_matrix.SETTINGS, "augment_shift": -0.01})
 
@@ -526,8 +529,9 @@ def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give
     report = tmp_path / "RESULTS.md"
     report.write_text((REPO / "docs" / "RESULTS.md").read_text())
     m = results.matrix(results.build_parser().parse_args(["--test", *table]))
-    beside = REPO / m.beside if m.beside else None
-    results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables, beside)
+    beside, against = (REPO / p if p else None for p in (m.beside, m.against))
+    results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables, beside,
+                              against)
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
     for path in (REPO / m.docs).glob("*__s*.json"):
         rec = json.loads(path.read_text())
@@ -607,6 +611,28 @@ def test_the_seeds_table_averages_the_seeds_and_gives_the_gap_with_its_standard_
     # FlowPolicy moves 20, 10, 10 (c counts: both of its seeds ran); DDIM 20, 0
     assert "FlowPolicy (one-step), seed s0 to s1 on the same task: median move 10.0 points, largest 20.0 (3 task(s))." in text
     assert "DDIM baseline, seed s0 to s1 on the same task: median move 10.0 points, largest 20.0 (2 task(s))." in text
+
+
+def test_the_recipe_table_gives_each_method_s_change_and_the_gap_at_the_recipe_with_standard_errors():
+    groups = {"a": "easy", "b": "easy", "c": "hard"}
+    first = {(t, m, 0): _rec(t, m, 0, r) for t, m, r in
+             (("a", "flowpolicy", 0.5), ("a", "ddim", 0.7), ("b", "flowpolicy", 1.0), ("b", "ddim", 1.0),
+              ("c", "flowpolicy", 0.2), ("c", "ddim", 0.4))}
+    second = {(t, m, 0): _rec(t, m, 0, r) for t, m, r in
+              (("a", "flowpolicy", 0.8), ("a", "ddim", 0.6), ("b", "flowpolicy", 0.9), ("b", "ddim", 1.0),
+               ("c", "flowpolicy", 0.3))}
+    text = "\n".join(results_report.recipe_table(first, second, "shift2cm", groups))
+    assert "| group | task | FlowPolicy test set / shift2cm % | change | DDIM test set / shift2cm % | change |" in text
+    assert "| easy | a | 50.0 / 80.0 | +30.0 | 70.0 / 60.0 | -10.0 |" in text
+    assert "| hard | c | 20.0 / 30.0 | +10.0 | 40.0 / pending | pending |" in text    # c's DDIM run is pending
+    # FlowPolicy changes +30, -10, +10: mean +10.0, sd 20.0, se 11.5; DDIM -10, 0: mean -5.0, sd 7.07, se 5.0
+    assert ("FlowPolicy (one-step), shift2cm minus the test set per task: mean +10.0 points, standard error 11.5 "
+            "(3 of 3 task(s)); means over those tasks 56.7% and **66.7%**.") in text
+    assert ("DDIM baseline, shift2cm minus the test set per task: mean -5.0 points, standard error 5.0 (2 of 3 "
+            "task(s)); means over those tasks 85.0% and **80.0%**.") in text
+    # at the recipe, FlowPolicy minus DDIM on a and b: +20, -10: mean +5.0, sd 21.2, se 15.0
+    assert "At shift2cm, FlowPolicy minus DDIM per task: mean +5.0 points, standard error 15.0 (2 of 3 task(s))." in text
+    assert results_report.recipe_table({}, {}, "shift2cm", groups)[-1] == "| hard | c | pending / pending | pending | pending / pending | pending |"
 
 
 @pytest.mark.unit
