@@ -59,6 +59,12 @@ def _of(runs: dict, task: str, method: str) -> list[dict]:
     return [rec for (t, m, _), rec in runs.items() if (t, m) == (task, method)]
 
 
+def _rate(runs: dict, task: str, method: str) -> float | None:
+    """The success % of `method`'s one run on `task` in `runs`; None while it is pending."""
+    rec = next(iter(_of(runs, task, method)), None)
+    return None if rec is None else 100 * rec["success_mean"]
+
+
 def summary_table(runs: dict, experts: dict, tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert; then the means."""
     import numpy as np
@@ -313,10 +319,6 @@ def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[
     figure moves from seed to seed."""
     import numpy as np
 
-    def rate(runs, task, m):
-        rec = next(iter(_of(runs, task, m)), None)
-        return None if rec is None else 100 * rec["success_mean"]
-
     def pair(a, b):
         return " / ".join("pending" if x is None else f"{x:.1f}" for x in (a, b))
 
@@ -327,7 +329,7 @@ def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[
     moves: dict[str, list[float]] = {"flowpolicy": [], "ddim": []}
     for group in paper:
         for task in [t for t, g in groups.items() if g == group]:
-            r = {m: (rate(first, task, m), rate(second, task, m)) for m in ("flowpolicy", "ddim")}
+            r = {m: (_rate(first, task, m), _rate(second, task, m)) for m in ("flowpolicy", "ddim")}
             done = all(x is not None for xs in r.values() for x in xs)
             means = {m: float(np.mean(xs)) for m, xs in r.items()} if done else {}
             for m, (a, b) in r.items():
@@ -365,10 +367,6 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str])
     its standard error, the figures its declared rule reads."""
     import numpy as np
 
-    def rate(runs, task, m):
-        rec = next(iter(_of(runs, task, m)), None)
-        return None if rec is None else 100 * rec["success_mean"]
-
     def cells(a, b):
         pair = " / ".join("pending" if x is None else f"{x:.1f}" for x in (a, b))
         return f"{pair} | " + ("pending" if a is None or b is None else f"{b - a:+.1f}")
@@ -383,7 +381,7 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str])
     gaps = []
     for group in dict.fromkeys(groups.values()):
         for task in [t for t, g in groups.items() if g == group]:
-            r = {m: (rate(first, task, m), rate(second, task, m)) for m in ("flowpolicy", "ddim")}
+            r = {m: (_rate(first, task, m), _rate(second, task, m)) for m in ("flowpolicy", "ddim")}
             for m, (a, b) in r.items():
                 if a is not None and b is not None:
                     pairs[m].append((a, b))
