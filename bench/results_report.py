@@ -65,6 +65,13 @@ def _rate(runs: dict, task: str, method: str) -> float | None:
     return None if rec is None else 100 * rec["success_mean"]
 
 
+def _mean_se(xs: list[float]) -> str:
+    """'mean +x points, standard error y' of per-task differences (no standard error of a single one)."""
+    import numpy as np
+    se = f", standard error {np.std(xs, ddof=1) / np.sqrt(len(xs)):.1f}" if len(xs) > 1 else ""
+    return f"mean {np.mean(xs):+.1f} points{se}"
+
+
 def summary_table(runs: dict, experts: dict, tasks: list[str]) -> list[str]:
     """Per task: each method's mean over its finished training seeds, beside the expert; then the means."""
     import numpy as np
@@ -348,11 +355,9 @@ def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[
                    f"| {fp} / {dp3} |")
     every = [x for got in both.values() for x in got]
     if every:
-        gap = np.array([f - d for f, d in every])
-        se = f", standard error {gap.std(ddof=1) / np.sqrt(len(gap)):.1f}" if len(gap) > 1 else ""
         out.append(f"\nOver the {len(every)} of {len(groups)} task(s) with both seeds of both methods: FlowPolicy "
                    f"**{np.mean([f for f, _ in every]):.1f}%**, DDIM **{np.mean([d for _, d in every]):.1f}%**; "
-                   f"FlowPolicy minus DDIM per task, two-seed means: mean {gap.mean():+.1f} points{se}.")
+                   f"FlowPolicy minus DDIM per task, two-seed means: {_mean_se([f - d for f, d in every])}.")
     for m, xs in moves.items():
         if xs:
             out.append(f"\n{NAMES[m]}, seed s{s0} to s{s1} on the same task: median move {np.median(xs):.1f} points, "
@@ -372,8 +377,7 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str])
         return f"{pair} | " + ("pending" if a is None or b is None else f"{b - a:+.1f}")
 
     def mean_se(xs):
-        se = f", standard error {np.std(xs, ddof=1) / np.sqrt(len(xs)):.1f}" if len(xs) > 1 else ""
-        return f"mean {np.mean(xs):+.1f} points{se} ({len(xs)} of {len(groups)} task(s))"
+        return f"{_mean_se(xs)} ({len(xs)} of {len(groups)} task(s))"
 
     out = [f"| group | task | FlowPolicy test set / {recipe} % | change | DDIM test set / {recipe} % | change |",
            "|---|---|---|---|---|---|"]
