@@ -322,7 +322,8 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
         if args.test:
             build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside, m.against)
         else:
-            build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command)
+            build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command, m.tables, m.against,
+                  data.DEV_TASKS)
         log(f"report: {m.report}")
         return 0
     except KeyboardInterrupt:

@@ -73,10 +73,11 @@ NEXT = {
 # The development tasks again at a recipe chosen later, beside NEXT and never in its place, by name (docs/RESULTS.md,
 # "The development tasks with the scene shift", declared before its first run): NEXT's runs and settings plus the
 # recipe's own, in its own folders (demos collected again, with the state_xyz the shift needs). `fp-bench results
-# --next --recipe NAME` runs it. The two precision tasks first, FlowPolicy first.
+# --next --recipe NAME` runs it, and its report sets each task against NEXT's records ("against", in the table
+# dev-against<tables>). The two precision tasks first, FlowPolicy first.
 NEXT_MORE_RECIPES = {
     "shift2cm": {"folder": "dev-shift2cm", "work": "runs/results-dev-shift2cm",
-                 "report": "runs/results-dev-shift2cm/RESULTS.md",
+                 "report": "runs/results-dev-shift2cm/RESULTS.md", "tables": "-shift2cm", "against": NEXT["folder"],
                  "settings": {**NEXT["settings"], "augment_shift": 0.02},
                  "runs": tuple(f"{task}/{method}/s0" for method in METHODS
                                for task in ("assembly", "hammer", "door-open", "button-press-wall", "drawer-open"))},

@@ -245,7 +245,8 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-seeds-s1": "The test set's two training seeds side by side",
           "test-set-shift2cm": "The test set with the scene shift of 2 cm",
           "test-pending-shift2cm": "Pending runs of the test set with the scene shift",
-          "test-against-shift2cm": "The test set with and without the scene shift"}
+          "test-against-shift2cm": "The test set with and without the scene shift",
+          "dev-against-shift2cm": "The development tasks with and without the scene shift"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -365,11 +366,12 @@ def seeds_table(first: dict, second: dict, seeds: tuple[int, int], groups: dict[
     return out
 
 
-def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str]) -> list[str]:
-    """A test table at a later recipe set against the declared test table (the same training seed, demos and
-    evaluation episodes): per task each method's success in both and the change; then, over the tasks with both,
-    each method's change per task with its standard error, and the gap between the methods at the recipe with
-    its standard error, the figures its declared rule reads."""
+def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str],
+                 base: str = "the test set") -> list[str]:
+    """A table at a later recipe set against the one it was declared beside (`base`: its name; the same training
+    seed, demos and evaluation episodes): per task each method's success in both and the change; then, over the
+    tasks with both, each method's change per task with its standard error, and the gap between the methods at
+    the recipe with its standard error, the figures its declared rule reads."""
     import numpy as np
 
     def cells(a, b):
@@ -379,7 +381,8 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str])
     def mean_se(xs):
         return f"{_mean_se(xs)} ({len(xs)} of {len(groups)} task(s))"
 
-    out = [f"| group | task | FlowPolicy test set / {recipe} % | change | DDIM test set / {recipe} % | change |",
+    short = base.removeprefix("the ")
+    out = [f"| group | task | FlowPolicy {short} / {recipe} % | change | DDIM {short} / {recipe} % | change |",
            "|---|---|---|---|---|---|"]
     pairs: dict[str, list[tuple[float, float]]] = {"flowpolicy": [], "ddim": []}
     gaps = []
@@ -394,7 +397,7 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str])
             out.append(f"| {group} | {task} | {cells(*r['flowpolicy'])} | {cells(*r['ddim'])} |")
     for m, got in pairs.items():
         if got:
-            out.append(f"\n{NAMES[m]}, {recipe} minus the test set per task: {mean_se([b - a for a, b in got])}; "
+            out.append(f"\n{NAMES[m]}, {recipe} minus {base} per task: {mean_se([b - a for a, b in got])}; "
                        f"means over those tasks {np.mean([a for a, _ in got]):.1f}% and "
                        f"**{np.mean([b for _, b in got]):.1f}%**.")
     if gaps:
@@ -435,10 +438,13 @@ def _rewrite(report: Path, tables: dict[str, list[str]]) -> Path:
     return report
 
 
-def build(report: Path, docs: Path, declared: list, command: str = "fp-bench results") -> Path:
+def build(report: Path, docs: Path, declared: list, command: str = "fp-bench results", suffix: str = "",
+          against: Path | None = None, groups: dict[str, str] | None = None) -> Path:
     """Rewrites the tables of `report` from <docs>/*.json, <docs>/probes/*.json and <docs>/precision/*.json (fp-eval
     --backend summaries, TASK__BACKEND.json); `declared`: the matrix's
-    (task, method, seed) runs, those without a JSON listed as pending with the `command` that runs them."""
+    (task, method, seed) runs, those without a JSON listed as pending with the `command` that runs them;
+    `against`: the records of the matrix these (a later recipe's) are set against in the table dev-against<suffix>,
+    by the `groups` of their tasks (task -> difficulty group)."""
     runs, experts = load_results(docs)
     tasks = list(dict.fromkeys([r[0] for r in declared] + [k[0] for k in runs]))
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
@@ -446,4 +452,8 @@ def build(report: Path, docs: Path, declared: list, command: str = "fp-bench res
               "probes": probe_table(load_probes(docs / "probes")), "runs": runs_table(runs, experts, tasks),
               "pending": pending or ["None: every declared run has a result."],
               "commands": commands(runs, experts), "low-precision": precision_table(load_precision(docs / "precision"))}
+    if against is not None:
+        first = load_results(against)[0] if against.is_dir() else {}
+        mine = {t: g for t, g in (groups or {}).items() if t in tasks}
+        tables[f"dev-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), mine, "the test recipe")
     return _rewrite(report, tables)

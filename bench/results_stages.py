@@ -92,7 +92,7 @@ class Matrix:
     command: str = "fp-bench results"  # what runs this matrix; the report prints it beside the pending runs
     tables: str = ""                   # the suffix of its report tables' markers (a second test-set table)
     beside: Path | None = None         # another test table's records, set side by side with this one's by seed
-    against: Path | None = None        # the declared test table's records, which a later recipe's are set against
+    against: Path | None = None        # the records of the table a later recipe's are set against (declared beside it)
 
     def dataset(self, task: str) -> Path:
         return self.work / "data" / f"{task}.zarr"

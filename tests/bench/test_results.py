@@ -356,7 +356,8 @@ def test_the_declared_next_matrix_runs_development_tasks_at_the_test_recipe():
 def test_the_next_matrix_at_another_recipe_has_its_own_folders_and_settings(tmp_path, capsys):
     data = _data(folder="dev", work=str(tmp_path / "w"), settings={"steps": 4000}, runs=("hammer/flowpolicy/s0",))
     data.NEXT_MORE_RECIPES = {"shift1cm": {"folder": "dev-shift1cm", "work": str(tmp_path / "w1"),
-                                           "report": str(tmp_path / "R1.md"),
+                                           "report": str(tmp_path / "R1.md"), "tables": "-shift1cm",
+                                           "against": str(REPO / "docs" / "results" / "dev-steps4000-bf16"),
                                            "settings": {"steps": 4000, "augment_shift": 0.01},
                                            "runs": ("hammer/flowpolicy/s0", "hammer/ddim/s0")}}
     m = results.matrix(results.build_parser(data).parse_args(["--next", "--recipe", "shift1cm"]), data)
@@ -367,6 +368,12 @@ def test_the_next_matrix_at_another_recipe_has_its_own_folders_and_settings(tmp_
     assert results.matrix(results.build_parser(data).parse_args(["--next"]), data).settings.augment_shift == 0.0
     assert results.main(["--next", "--recipe", "shift1cm", "--list"], data=data) == 0
     assert "hammer/ddim/s0" in capsys.readouterr().out
+    # its report sets each of its tasks against the matrix it was declared beside (NEXT's committed records)
+    assert results.main(["--next", "--recipe", "shift1cm", "--report-only"], data=data) == 0
+    text = (tmp_path / "R1.md").read_text()
+    assert "<!-- fp-bench results: dev-against-shift1cm -->" in text
+    assert "| medium | hammer | 83.3 / pending | pending | 86.7 / pending | pending |" in text
+    assert "door-open" not in text.split("dev-against-shift1cm -->")[1]       # only the tasks it runs
     _refused_in_one_line(
         data, capsys,
         (["--next", "--recipe", "shift9cm", "--list"], "no next matrix is declared at recipe 'shift9cm' (declared: shift1cm;"),
@@ -377,6 +384,7 @@ def test_the_next_matrix_at_another_recipe_has_its_own_folders_and_settings(tmp_
 
 def test_the_declared_development_shift_recipe_differs_from_next_in_its_shift_alone():
     more, nxt = results_matrix.NEXT_MORE_RECIPES["shift2cm"], results_matrix.NEXT
+    assert more["against"] == nxt["folder"]           # its report reads each task against NEXT's records
     assert more["settings"] == {**nxt["settings"], "augment_shift": 0.02}
     assert more["settings"] == results_matrix.TEST_MORE_RECIPES["shift2cm"]["settings"]   # the test table's recipe
     assert sorted(more["runs"]) == sorted(nxt["runs"])
@@ -633,6 +641,27 @@ def test_the_recipe_table_gives_each_method_s_change_and_the_gap_at_the_recipe_w
     # at the recipe, FlowPolicy minus DDIM on a and b: +20, -10: mean +5.0, sd 21.2, se 15.0
     assert "At shift2cm, FlowPolicy minus DDIM per task: mean +5.0 points, standard error 15.0 (2 of 3 task(s))." in text
     assert results_report.recipe_table({}, {}, "shift2cm", groups)[-1] == "| hard | c | pending / pending | pending | pending / pending | pending |"
+
+
+def test_the_development_recipe_table_sets_each_run_against_the_test_recipe_s(tmp_path):
+    against = REPO / "docs" / "results" / "dev-steps4000-bf16"
+    docs = tmp_path / "dev-shift"
+    docs.mkdir()
+    rec = json.loads((against / "hammer__flowpolicy__s0.json").read_text())
+    (docs / "hammer__flowpolicy__s0.json").write_text(json.dumps({**rec, "successes": 54, "success_mean": 0.9}))
+    declared = [("hammer", "flowpolicy", 0), ("assembly", "flowpolicy", 0)]
+    report = results_report.build(tmp_path / "R.md", docs, declared, "fp-bench results --next --recipe shift2cm",
+                                  "-shift2cm", against, results_matrix.DEV_TASKS)
+    text = report.read_text()
+    assert "## The development tasks with and without the scene shift" in text
+    assert ("| group | task | FlowPolicy test recipe / shift2cm % | change | DDIM test recipe / shift2cm % | "
+            "change |") in text
+    assert "| medium | hammer | 83.3 / 90.0 | +6.7 | 86.7 / pending | pending |" in text
+    assert "| hard | assembly | 88.3 / pending | pending | 80.0 / pending | pending |" in text
+    assert text.index("| medium | hammer") < text.index("| hard | assembly")    # by group, as the split has them
+    assert ("FlowPolicy (one-step), shift2cm minus the test recipe per task: mean +6.7 points (1 of 2 task(s)); "
+            "means over those tasks 83.3% and **90.0%**.") in text                # no standard error of one task
+    assert "`assembly/flowpolicy/s0`: `fp-bench results --next --recipe shift2cm --runs assembly/flowpolicy/s0`" in text
 
 
 @pytest.mark.unit
