@@ -8,7 +8,10 @@ median of `rounds` short runs of `round_steps` steps, the candidates interleaved
 drifts during the run moves them alike. Candidates (`CANDIDATES`: `TrainConfig.kernels` and `.precision`):
   reference   autograd through every point of the cloud, stock convolutions and AdamW, fp32
   fast        the arg-max points' backward, live-tap convolutions, fused AdamW: the same gradients, fp32
-  fast-bf16   fast, the arg-max points found in bfloat16 (fp-train --precision bf16)
+  fast-bf16   fast, the arg-max points found in bfloat16 (fp-train --precision bf16: one of the next two,
+              by the CPU's bf16 units)
+  fast-bf16-native   fast-bf16 in bfloat16 kernels on any CPU (emulated where it has no bf16 units)
+  fast-bf16-rounded  fast-bf16 in fp32 arithmetic on bf16-rounded values on any CPU
   autocast-bf16  fast, every forward pass under bfloat16 autocast (slower: not an fp-train option)
 """
 from __future__ import annotations
@@ -29,6 +32,8 @@ CANDIDATES = {
     "reference": {"kernels": "reference", "precision": "fp32"},
     "fast": {"kernels": "fast", "precision": "fp32"},
     "fast-bf16": {"kernels": "fast", "precision": "bf16"},
+    "fast-bf16-native": {"kernels": "fast", "precision": "bf16-native"},
+    "fast-bf16-rounded": {"kernels": "fast", "precision": "bf16-rounded"},
     "autocast-bf16": {"kernels": "fast", "precision": "bf16-autocast"},
 }
 

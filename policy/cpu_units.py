@@ -1,6 +1,6 @@
 """Which low-precision units the CPU has (Linux /proc/cpuinfo flags): they decide what bf16 and int8 gain.
 
-Without AVX512-BF16 or AMX-BF16, bfloat16 arithmetic is emulated and slower than fp32 (docs/training.md).
+Without AVX512-BF16 or AMX-BF16, bfloat16 kernels are emulated and slower than fp32 (docs/training.md).
 """
 from __future__ import annotations
 

@@ -26,9 +26,12 @@ class PointEncoder(nn.Module):
         self.mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(nn.Linear(d_in, out_dim), nn.LayerNorm(out_dim))
         self.argmax_backward = True   # False: autograd through the whole cloud (fp-bench train's reference)
-        # True: the arg-max points are found in bfloat16 (their values and gradients stay fp32), so a channel
-        # may take a point within bf16 rounding of its true maximum (fp-train --precision bf16)
-        self.argmax_search_bf16 = False
+        # How the arg-max points are found (their values and gradients stay fp32): "fp32"; "bf16-kernels", in
+        # bfloat16 kernels; "bf16-rounded", the same bfloat16 values from fp32 arithmetic on bf16-rounded
+        # operands, each Linear and LayerNorm output rounded to bf16 (equal up to the order of summation, and
+        # faster where the CPU has no bf16 units). With either bf16 search a channel may take a point within bf16
+        # rounding of its true maximum (fp-train --precision bf16; docs/training.md).
+        self.argmax_search = "fp32"
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.training and self.argmax_backward and torch.is_grad_enabled():
@@ -48,7 +51,8 @@ class PointEncoder(nn.Module):
         b, n = points.shape[:2]
         with torch.no_grad():
             # A few clouds at a time, so that each level's activations stay in the CPU's cache.
-            with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=self.argmax_search_bf16):
+            autocast = self.argmax_search == "bf16-kernels"
+            with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=autocast):
                 arg = torch.cat([self._arg_max_points(chunk) for chunk in points.split(self.ARGMAX_CHUNK)])  # (B, C)
             key = arg + n * torch.arange(b, device=points.device).unsqueeze(1)    # (B, C) row of (B*N, 3)
             rows, where = torch.unique(key, return_inverse=True)                  # (M,), (B, C) into rows
@@ -57,11 +61,26 @@ class PointEncoder(nn.Module):
     def _arg_max_points(self, points: torch.Tensor) -> torch.Tensor:
         """points (b, N, 3) -> (b, C): the index of each channel's maximum point, without autograd."""
         h, layers = points, list(self.mlp)
+        rounded = self.argmax_search == "bf16-rounded"
         for i in range(0, len(layers), 3):                 # (Linear, LayerNorm, ReLU) per level
-            h = layers[i + 1](layers[i](h))
+            if rounded:
+                h = _bf16(layers[i + 1](_bf16_linear(layers[i], h)))
+            else:
+                h = layers[i + 1](layers[i](h))
             if i + 3 < len(layers):
                 h = h.relu_()                              # the last ReLU moves no arg-max: skipped
         return h.max(dim=-2).indices
+
+
+def _bf16(x: torch.Tensor) -> torch.Tensor:
+    """x rounded to the nearest bfloat16, kept in fp32."""
+    return x.bfloat16().float()
+
+
+def _bf16_linear(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """What a bfloat16 Linear kernel gives, in fp32: the products of two bf16 values are exact in fp32, whose
+    sums such kernels accumulate in fp32 too, and the output is rounded to bf16 once."""
+    return _bf16(nn.functional.linear(_bf16(x), _bf16(linear.weight), _bf16(linear.bias)))
 
 
 class StateEncoder(nn.Module):

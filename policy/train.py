@@ -21,6 +21,7 @@ from .checkpoint import save_checkpoint
 from .config import PolicyConfig
 from .dataset import ReplayData
 from .ema import EMA
+from .cpu_units import bf16_emulated
 from .encoder import PointEncoder
 from .live_conv import LiveTapConv1d
 from .policy import Policy
@@ -28,7 +29,8 @@ from .windows import window_indices
 
 
 FP_TRAIN_PRECISIONS = ("fp32", "bf16")                   # fp-train --precision
-PRECISIONS = (*FP_TRAIN_PRECISIONS, "bf16-autocast")     # and the benchmark's rejected candidate
+# and fp-bench train's: "bf16" with its arg-max search fixed to one way, and the rejected whole-step autocast
+PRECISIONS = (*FP_TRAIN_PRECISIONS, "bf16-native", "bf16-rounded", "bf16-autocast")
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,9 @@ class TrainConfig:
     eval_every: int = 250
     val_episodes: int = 1
     device: str = "cpu"
-    # "bf16": the point encoder finds its arg-max points in bfloat16 (everything else stays fp32);
+    # "bf16": the point encoder finds its arg-max points in bfloat16 (everything else stays fp32), in bf16
+    # kernels where the device has bf16 units and in fp32 arithmetic on bf16-rounded values where the CPU
+    # lacks them ("bf16-native" / "bf16-rounded": one way on any machine; argmax_search);
     # "bf16-autocast": every forward pass under bfloat16 autocast (slower on the CPU: docs/training.md).
     precision: str = "fp32"
     # "reference": autograd through every point, stock convolutions and AdamW, for fp-bench train's
@@ -155,7 +159,8 @@ def train(
     policy.fit_normalizers(torch.from_numpy(data.data["point_cloud"][..., :3]),
                            torch.from_numpy(data.data["state"]), torch.from_numpy(data.data["action"]))
     policy.to(device).train()
-    _use_kernels(policy, tc.kernels, tc.precision)
+    search = argmax_search(tc.precision, device.type)
+    _use_kernels(policy, tc.kernels, search)
     ema = EMA(policy)
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay,
                             fused=tc.kernels == "fast" or None)
@@ -174,7 +179,7 @@ def train(
     provenance = {
         "steps": tc.steps, "seed": tc.seed, "data_hash": data.content_hash(), "train": asdict(tc),
         "episodes": data.n_episodes, "train_episodes": len(train_eps), "windows": len(windows),
-        "torch": torch.__version__,
+        "torch": torch.__version__, "argmax_search": search,
     }
 
     def save_state() -> None:
@@ -223,11 +228,20 @@ def train(
     return TrainResult(path=out, steps=step, seconds=elapsed, final_loss=loss_avg or 0.0, val_mse=val_mse, history=history)
 
 
-def _use_kernels(policy: Policy, kernels: str, precision: str) -> None:
+def argmax_search(precision: str, device: str) -> str:
+    """The point encoder's arg-max search (PointEncoder.argmax_search) at a training precision on a device:
+    emulated bf16 kernels cost a CPU without bf16 units more than fp32 does (docs/training.md), so there "bf16"
+    computes the same bf16 values in fp32 arithmetic."""
+    if precision == "bf16":
+        precision = "bf16-rounded" if device == "cpu" and bf16_emulated() else "bf16-native"
+    return {"bf16-native": "bf16-kernels", "bf16-rounded": "bf16-rounded"}.get(precision, "fp32")
+
+
+def _use_kernels(policy: Policy, kernels: str, search: str) -> None:
     for m in policy.modules():
         if isinstance(m, PointEncoder):
             m.argmax_backward = kernels == "fast"
-            m.argmax_search_bf16 = precision == "bf16"
+            m.argmax_search = search
         elif isinstance(m, LiveTapConv1d):
             m.live = kernels == "fast"
 

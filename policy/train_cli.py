@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch intra-op threads")
     p.add_argument("--precision", default="fp32", choices=FP_TRAIN_PRECISIONS,
                    help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
-                        "with AMX or AVX512-BF16 (values, gradients, weights and optimizer state stay fp32)")
+                        "with AMX or AVX512-BF16 and as fast as fp32 on others, where the same bf16 values come "
+                        "from fp32 arithmetic (values, gradients, weights and optimizer state stay fp32)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
@@ -151,8 +152,9 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
     except (DatasetError, ValueError) as e:
         return fail("fp-train", str(e))
     if tc.precision == "bf16" and tc.device == "cpu" and bf16_emulated():
-        print("fp-train: warning: this CPU has no AVX512-BF16 or AMX-BF16 units, so --precision bf16 runs "
-              "emulated and slower than fp32 (docs/training.md)", file=sys.stderr)
+        print("fp-train: note: this CPU has no AVX512-BF16 or AMX-BF16 units, so --precision bf16 finds the "
+              "arg-max points in fp32 arithmetic on bf16-rounded values (the same values; docs/training.md)",
+              file=sys.stderr)
     task = args.task or data.attrs.get("task", "unknown")
     obs_meta = data.attrs.get("observation", {})
     on_eval = make_on_eval(args, task, obs_meta, config.spec) if make_on_eval else None

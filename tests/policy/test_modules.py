@@ -81,6 +81,30 @@ def test_point_encoder_training_path_is_only_taken_with_autograd():
     assert torch.equal(out, enc.projection(enc.mlp(pts).max(dim=-2).values))
 
 
+def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
+    """fp32 arithmetic on bf16-rounded values gives bf16 kernels' activations up to the order of summation, so
+    both searches take the same arg-max points; the fp32 search takes other points for some channels."""
+    torch.manual_seed(0)
+    enc = PointEncoder((64, 128, 256), 64)
+    for m in enc.mlp:
+        if isinstance(m, torch.nn.LayerNorm):   # away from the initial affine (1, 0), as a trained one is
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    pts = torch.rand(8, 512, 3) * 0.5
+    with torch.no_grad():
+        found = {}
+        for search in ("fp32", "bf16-kernels", "bf16-rounded"):
+            enc.argmax_search = search
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=search == "bf16-kernels"):
+                found[search] = enc._arg_max_points(pts)                        # (8, 256)
+    same = (found["bf16-rounded"] == found["bf16-kernels"]).float().mean().item()
+    assert same >= 0.995
+    assert (found["fp32"] == found["bf16-kernels"]).float().mean().item() < same - 0.05
+    enc.argmax_search = "bf16-rounded"                # and the training path takes its values from those points
+    out = enc.train()(pts)
+    assert torch.allclose(out, enc.projection(enc.mlp(pts).max(dim=-2).values), atol=0.05)
+
+
 def test_a_bf16_network_runs_in_bf16_end_to_end():
     """The time embedding follows a floating input's dtype (a bf16 copy of the network, as on a GPU), and stays
     float32 for DDIM's integer timesteps."""

@@ -3,11 +3,12 @@ import pytest
 import torch
 import zarr
 
+from flowpolicy.policy import train as train_module
 from flowpolicy.policy import train_cli
 from flowpolicy.policy.checkpoint import load_checkpoint
 from flowpolicy.policy.config import DEFAULT_PRESET, PRESETS, RECIPES, Recipe, make_config
 from flowpolicy.policy.dataset import read_dataset
-from flowpolicy.policy.train import TrainConfig, _batch_rows, cosine_with_warmup, train
+from flowpolicy.policy.train import TrainConfig, _batch_rows, argmax_search, cosine_with_warmup, train
 from tests.helpers import make_toy_dataset
 
 pytestmark = pytest.mark.unit
@@ -233,15 +234,31 @@ def test_bf16_training_keeps_fp32_weights_and_learns(toy, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("emulated", [True, False])
-def test_bf16_on_a_cpu_without_bf16_units_warns_and_still_trains(toy, tmp_path, capsys, monkeypatch, emulated):
+def test_bf16_on_a_cpu_without_bf16_units_searches_on_rounded_values_and_says_so(toy, tmp_path, capsys, monkeypatch,
+                                                                                 emulated):
     monkeypatch.setattr(train_cli, "bf16_emulated", lambda: emulated)
+    monkeypatch.setattr(train_module, "bf16_emulated", lambda: emulated)
     argv = ["--data", str(toy), "--out", str(tmp_path / "w.pt"), "--preset", "tiny", "--steps", "2",
             "--batch-size", "8", "--no-progress", "--n-points", "16", "--device", "cpu"]
     assert train_cli.main(argv + ["--precision", "bf16"]) == 0
     err = capsys.readouterr().err
     assert ("no AVX512-BF16 or AMX-BF16 units" in err) == emulated
-    assert train_cli.main(argv + ["--out", str(tmp_path / "f.pt")]) == 0       # fp32: nothing to warn about
+    search = load_checkpoint(tmp_path / "w.pt").provenance["argmax_search"]
+    assert search == ("bf16-rounded" if emulated else "bf16-kernels")
+    assert train_cli.main(argv + ["--out", str(tmp_path / "f.pt")]) == 0       # fp32: nothing to say
     assert "AMX" not in capsys.readouterr().err
+    assert load_checkpoint(tmp_path / "f.pt").provenance["argmax_search"] == "fp32"
+
+
+def test_each_precision_names_its_arg_max_search(monkeypatch):
+    for emulated, on_cpu in ((True, "bf16-rounded"), (False, "bf16-kernels")):
+        monkeypatch.setattr(train_module, "bf16_emulated", lambda: emulated)
+        assert argmax_search("bf16", "cpu") == on_cpu
+        assert argmax_search("bf16", "cuda") == "bf16-kernels"           # a GPU's bf16 is native
+        assert (argmax_search("bf16-native", "cpu"), argmax_search("bf16-rounded", "cuda")) == \
+            ("bf16-kernels", "bf16-rounded")                              # fp-bench train's fixed candidates
+        # fp32, and whole-step autocast, whose search has always run in fp32 inside it
+        assert argmax_search("fp32", "cpu") == argmax_search("bf16-autocast", "cpu") == "fp32"
 
 
 def _with_state_xyz(path, state_xyz):
