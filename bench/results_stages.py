@@ -297,7 +297,8 @@ def record_run(run: Run, m: Matrix, commands: Commands, log) -> dict:
            "inference_ms": {k: summary["latency_ms"][k] for k in ("p50", "p90", "p99", "mean")},
            "protocol_top5": top_k_mean(history),     # the paper's figure: top-5 in-training rollouts (optimistic)
            "checkpoint": {"path": str(ckpt), "bytes": ckpt.stat().st_size, "sha256": sha256(ckpt),
-                          "data_hash": prov.get("data_hash"), "finished": prov.get("finished")},
+                          "data_hash": prov.get("data_hash"), "finished": prov.get("finished"),
+                          "argmax_search": prov.get("argmax_search")},
            "commands": {"collect": shell("fp-collect", collect_argv(run.task, s, data)),
                         "train": shell("fp-train", train), "eval": shell("fp-eval", evaluate)},
            "settings": s.to_dict(), "machine": machine()}

@@ -117,6 +117,7 @@ def test_the_record_holds_the_figures_and_the_exact_commands(pipeline):
         ("door-open", "flowpolicy", "tiny", 1, 4, 2)
     assert [h["step"] for h in rec["history"]] == [2, 4] and rec["protocol_top5"] is None
     assert rec["crop"] == list(ObsConfig.for_task("door-open").crop)      # the dataset's, via the checkpoint
+    assert rec["checkpoint"]["argmax_search"] == "fp32"                     # fp32 training's, via the checkpoint
     work = pipeline / "work"
     assert rec["commands"] == {
         "collect": f"fp-collect --task door-open --episodes 3 --out {work}/data/door-open.zarr --seed 0 "
