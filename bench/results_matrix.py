@@ -12,6 +12,7 @@ DEV_TASKS = {
     "door-open": "easy", "button-press-wall": "easy", "drawer-open": "easy", "hammer": "medium",
     "assembly": "hard", "pick-place-wall": "very hard",
     "sweep": "medium",          # added 2026-12-22, before its first run, to probe the test set's medium shortfall
+    "box-close": "medium",      # added 2026-12-22, before its first run: sweep did not show the shortfall
 }
 TEST_TASKS = {
     "coffee-button": "easy", "dial-turn": "easy", "window-open": "easy",
