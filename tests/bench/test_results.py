@@ -148,8 +148,9 @@ def test_the_report_fills_its_tables_and_keeps_the_prose(pipeline):
     assert "| door-open | FlowPolicy (one-step) | 0 | 1 | 50.0 +- 50.0 (1/2) | 100 / 0 | 1.5 |" in text
     for r in results_matrix.RUNS[1:]:
         assert f"- `{parse_run(r).label}`: `fp-bench results --runs {parse_run(r).label}`" in text
-    # every table but the test set's (`--test` fills those)
-    assert text.count("<!-- fp-bench results: ") == len([t for t in results_report.TITLES if not t.startswith("test-")])
+    # every table but the test set's (`--test` fills those) and a later recipe's (`--next --recipe` fills those)
+    own = [t for t in results_report.TITLES if not t.startswith(("test-", "dev-against"))]
+    assert text.count("<!-- fp-bench results: ") == len(own) and "dev-against" not in text
 
 
 def test_a_rerun_redoes_nothing_that_is_done(pipeline):
