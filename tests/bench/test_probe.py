@@ -48,6 +48,7 @@ def test_the_probe_scores_the_validation_layouts(root):
     assert v["success_per_seed"] == {str(s): float(e["success"]) for s, e in zip((0, 1), eps)}
     assert (rec["steps"], rec["batch_size"], rec["delta_t"], rec["method"]) == (4, 8, 0.05, "flowpolicy")
     assert rec["crop"] == list(ObsConfig.for_task("door-open").crop)     # the dataset's, via the checkpoint
+    assert rec["checkpoint"]["argmax_search"] == "fp32"                 # fp32 training's, via the checkpoint
     assert [h["step"] for h in rec["history"]] == [2, 4]
     train = rec["commands"]["train"].split()
     for opt, value in zip(TINY[::2], TINY[1::2]):                 # each option once, with the probe's value
