@@ -13,6 +13,8 @@ DEV_TASKS = {
     "assembly": "hard", "pick-place-wall": "very hard",
     "sweep": "medium",          # added 2026-12-22, before its first run, to probe the test set's medium shortfall
     "box-close": "medium",      # added 2026-12-22, before its first run: sweep did not show the shortfall
+    "bin-picking": "medium",    # added 2026-12-22, before their first runs: box-close did not show it either
+    "soccer": "medium",
 }
 TEST_TASKS = {
     "coffee-button": "easy", "dial-turn": "easy", "window-open": "easy",
