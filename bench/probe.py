@@ -2,6 +2,7 @@
 
     fp-bench probe --task drawer-open --method flowpolicy --name b16 -- --batch-size 16 --steps 4000
     fp-bench probe --task pick-place-wall --name demos20 --demos 20 -- --steps 4000 --precision bf16
+    fp-bench probe --task bin-picking --name b16 --action-steps 1 -- --batch-size 16 --steps 4000
 
 Settings are chosen on these probes, never on the evaluation episodes of the results table: the probe trains
 on the matrix's own dataset (the same 10 demos; another --demos or fp-train --n-points collects its own, the
@@ -9,7 +10,8 @@ same layouts first) with the matrix's settings, overridden by the fp-train argum
 `fp-eval --layouts validation` (a layout stream disjoint from both the demo and the evaluation layouts). Each
 finished probe writes a small JSON under docs/results/probes/, which the results report lists, with commands that
 repeat it exactly (its `probe` command names every fp-train setting, not only the changed ones); a second call
-with the same name reuses the checkpoint and the evaluation.
+with the same name reuses the checkpoint and the evaluation. --action-steps N scores the same checkpoint executing
+only the first N actions of each call (an evaluation setting: its record is <name>-act<N>, beside <name>'s).
 Only development tasks are probed (DEV_TASKS in bench/results_matrix.py).
 """
 from __future__ import annotations
@@ -84,13 +86,17 @@ def probe_data(task: str, s: Settings, data_work: Path, extra: list[str], demos:
 
 
 def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, docs: Path, extra: list[str],
-              commands: Commands, log=print, demos: int | None = None) -> tuple[dict, Path]:
+              commands: Commands, log=print, demos: int | None = None,
+              action_steps: int | None = None) -> tuple[dict, Path]:
     """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is),
-    on the dataset of `probe_data` (`demos`: training demos, default the matrix's)."""
+    on the dataset of `probe_data` (`demos`: training demos, default the matrix's); `action_steps`: fp-eval
+    --action-steps, the record then <name>-act<N>."""
     ckpt = work / name / run.task / f"{run.method}-s{run.seed}.pt"
     s, data = probe_data(run.task, s, data_work, extra, demos)
-    out = ckpt.with_suffix(".validation.json")
+    act = "" if action_steps is None else f"-act{action_steps}"
+    out = ckpt.with_suffix(f".validation{act}.json")
     train, evaluate = probe_argvs(run, s, data, ckpt, out, extra)
+    evaluate += [] if action_steps is None else ["--action-steps", str(action_steps)]
     header = ensure_trained(run.task, s, data, ckpt, train, commands, log,
                             hint="choose another --name or delete that folder")
     summary = ensure_evaluated(ckpt, out, evaluate, commands, log)
@@ -98,8 +104,9 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
         raise ResultsError(f"{out}: not an evaluation on the validation layouts; delete it to rerun")
     prov, tc, history = header["provenance"], header["provenance"]["train"], training_history(ckpt)
     probe = ["--task", run.task, "--method", run.method, "--seed", str(run.seed), "--name", name, "--data-work",
-             str(data_work), *(["--demos", str(s.demos)] if demos is not None else []), "--", *without(train, OWN)]
-    rec = {"name": name, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
+             str(data_work), *(["--demos", str(s.demos)] if demos is not None else []),
+             *(["--action-steps", str(action_steps)] if action_steps is not None else []), "--", *without(train, OWN)]
+    rec = {"name": name + act, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"],
            "demos": prov.get("train_episodes"),
            **flow_settings(header["config"]), "crop": (header.get("obs_meta") or {}).get("crop"),
@@ -110,13 +117,14 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
                           "layout_stream": "validation"},
            "inference_ms_p50": summary["latency_ms"]["p50"], "history": history,
+           **({} if action_steps is None else {"action_steps": summary["policy"]["executed_steps"]}),
            "checkpoint": {"path": str(ckpt), "sha256": sha256(ckpt), "data_hash": prov.get("data_hash"),
                           "argmax_search": prov.get("argmax_search")},
            "commands": {"collect": shell("fp-collect", collect_argv(run.task, s, data)),
                         "train": shell("fp-train", train), "eval": shell("fp-eval", evaluate),
                         "probe": shell("fp-bench probe", probe)},
            "machine": machine(), "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    path = docs / f"{run.task}__{run.method}__s{run.seed}__{name}.json"
+    path = docs / f"{run.task}__{run.method}__s{run.seed}__{name}{act}.json"
     write_json(path, rec)
     return rec, path
 
@@ -130,6 +138,8 @@ def build_parser(data=results_matrix) -> Parser:
     p.add_argument("--name", help="probe name, e.g. b16-dt0.1 (letters, digits, . _ -)")
     p.add_argument("--demos", type=positive, help="training demos (default: the matrix's; another number trains on "
                                                   "demos collected for it, the matrix's layouts first)")
+    p.add_argument("--action-steps", type=positive, metavar="N",
+                   help="score the checkpoint executing the first N actions of each call (fp-eval --action-steps)")
     p.add_argument("--episodes", type=int, default=20, help="validation episodes per seed (default 20)")
     p.add_argument("--val-seeds", type=seeds, default=(0, 1), help="validation environment seeds (default 0,1)")
     p.add_argument("--data-work", default="runs/results", help="the results matrix's work folder (datasets)")
@@ -158,7 +168,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run = parse_run(f"{args.task}/{args.method}/s{args.seed}", data)
             s = Settings(**{**data.SETTINGS, "episodes": args.episodes, "eval_seeds": args.val_seeds})
             rec, path = run_probe(run, s, args.name, Path(args.data_work), Path(args.work), Path(args.docs), extra,
-                                  commands or project_commands(), demos=args.demos)
+                                  commands or project_commands(), demos=args.demos, action_steps=args.action_steps)
             v = rec["validation"]
             lines = [f"fp-bench probe: {rec['task']} {rec['method']} {rec['name']}: validation success "
                      f"{100 * v['success_mean']:.1f}% ({v['successes']}/{v['episodes']}) -> {path}"]

@@ -158,7 +158,8 @@ def probe_table(probes: list[dict]) -> list[str]:
         table = "-" if not p.get("crop") else "yes" if keeps_table(p["crop"]) else "no"
         sp = probe_spec(p)
         executed = PolicySpec(sp["n_points"], 1, 1, sp["horizon"], sp["n_obs_steps"], sp["n_action_steps"])
-        spec = f"{sp['demos']} / {sp['n_points']} / {sp['n_obs_steps']} / {sp['horizon']} / {executed.executed_steps}"
+        ran = "" if p.get("action_steps") is None else f"{p['action_steps']} of "   # fp-eval --action-steps
+        spec = f"{sp['demos']} / {sp['n_points']} / {sp['n_obs_steps']} / {sp['horizon']} / {ran}{executed.executed_steps}"
         out.append(f"| {p['task']} | {p['method']} | {p['name']} | {table} | {spec} | {p['train_seed']} | "
                    f"{p['steps']} | "
                    f"{p['batch_size']} | {p['lr']:g} | {flow if p['method'] == 'flowpolicy' else '-'} | "

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FlowPolicy only: network evaluations per action chunk (default: the checkpoint's, 1, "
                         "the paper's one step); N > 1 integrates the same field in N Euler steps, to measure "
                         "what sampling in one step costs (backends eager and folded, which run the torch network)")
+    p.add_argument("--action-steps", type=int, metavar="N",
+                   help="actions executed per call: the first N of the checkpoint's (default: all it was trained "
+                        "to execute, fp-train --n-action-steps); fewer re-plan from a fresh observation more often")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: rendering and inference alternate in this process, "
                         "and spinning OpenMP threads on a busy CPU cost more than they give for small nets)")
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.record_failures and not args.record:
             return fail("fp-eval", "--record-failures needs --record PATH (.mp4, .gif or .png)")
         policy = LocalPolicy(args.ckpt, device=args.device, noise_seed=args.noise_seed, backend=args.backend,
-                             flow_steps=args.flow_steps)
+                             flow_steps=args.flow_steps, action_steps=args.action_steps)
         task = resolve_task(args.task or policy.ckpt.task)
         s = policy.spec
         model = ModelSpec.from_policy(s, name=policy.ckpt.name, task=policy.ckpt.task, obs_meta=policy.obs_meta)

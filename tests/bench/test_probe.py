@@ -89,6 +89,22 @@ def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, cap
     assert ckpt.stat().st_mtime_ns == before
 
 
+def test_action_steps_score_the_same_checkpoint_beside_its_probe(root):
+    ckpt = root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.pt"
+    before = ckpt.stat().st_mtime_ns
+    assert probe.main(_args(root, "tiny", "--action-steps", "1") + ["--", *TINY]) == 0
+    assert ckpt.stat().st_mtime_ns == before                        # evaluated again, not trained again
+    rec = json.loads((root / "docs" / "door-open__flowpolicy__s0__tiny-act1.json").read_text())
+    summary = json.loads((root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.validation-act1.json").read_text())
+    assert (rec["name"], rec["action_steps"], summary["policy"]["executed_steps"]) == ("tiny-act1", 1, 1)
+    assert rec["validation"]["successes"] == sum(e["success"] for e in summary["episodes"])
+    assert rec["commands"]["eval"].endswith("--action-steps 1")
+    probe_cmd = rec["commands"]["probe"].split()
+    assert (probe_cmd[probe_cmd.index("--name") + 1], probe_cmd[probe_cmd.index("--action-steps") + 1]) == ("tiny", "1")
+    row = next(r for r in probe_table([rec]) if "tiny-act1" in r)
+    assert "/ 1 of 3 |" in row
+
+
 def test_override_names_each_option_once_with_the_extra_value():
     base = ["--data", "d", "--steps", "1000", "--no-progress", "--resume"]
     assert probe.override(base, ["--steps", "4000", "--delta-t", "0.1", "--resume", "--lr", "-1"]) == \

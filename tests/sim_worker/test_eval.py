@@ -98,10 +98,30 @@ def test_flow_steps_integrate_the_same_field(tiny_checkpoint, tmp_path):
     assert json.loads(out.read_text())["policy"]["network_evaluations"] == 2
 
 
+def test_action_steps_execute_the_first_actions_of_the_same_chunk(tiny_checkpoint, tmp_path):
+    """--action-steps N: the first N of the checkpoint's executed actions, on the same noise; the episode then
+    calls the policy once per N steps."""
+    rng = np.random.default_rng(3)
+    frame = (rng.uniform(-1, 1, (64, 3)).astype(np.float32), rng.uniform(0, 1, 9).astype(np.float32))
+    full, one = LocalPolicy(tiny_checkpoint, noise_seed=6), LocalPolicy(tiny_checkpoint, noise_seed=6, action_steps=1)
+    a, b = full.act(*frame), one.act(*frame)
+    assert a.shape == (3, 4) and b.shape == (1, 4)
+    np.testing.assert_array_equal(b, a[:1])
+    assert (one.describe()["executed_steps"], one.describe()["trained_executed_steps"]) == (1, 3)
+    out = {n: tmp_path / f"a{n}.json" for n in (1, 3)}
+    for n, path in out.items():
+        assert _exit_code(["--ckpt", tiny_checkpoint, "--action-steps", str(n), "--episodes", "1", "--seeds", "0",
+                           "--max-steps", "6", "--full-episodes", "--json", str(path), "--no-progress"]) == 0
+    calls = {n: json.loads(p.read_text())["episodes"][0]["policy_calls"] for n, p in out.items()}
+    assert calls == {1: 6, 3: 2}
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--ckpt", "/nonexistent/model.pt"], "fp-eval: error: /nonexistent/model.pt"),
     (["--flow-steps", "0"], "fp-eval: error: flow steps must be >= 1, got 0"),
     (["--flow-steps", "2", "--backend", "onnx"], "fp-eval: error: backend onnx runs the exported one-step network"),
+    (["--action-steps", "0"], "fp-eval: error: action steps must be between 1 and the 3 actions"),
+    (["--action-steps", "4"], "fp-eval: error: action steps must be between 1 and the 3 actions"),
     (["--seeds", "x"], "fp-eval: error: bad seed list 'x'"),
     (["--record-failures"], "fp-eval: error: --record-failures needs --record PATH"),
 ])
