@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-episodes", type=int, default=1, help="episodes to put in the video (default 1)")
     p.add_argument("--record-failures", action="store_true",
                    help="put only failed episodes in the video: the first --record-episodes of them")
+    p.add_argument("--trace", metavar="PATH.npz",
+                   help="write every step's simulator state and executed action here (flowpolicy.sim_worker.trace), "
+                        "to read what the policy did offline, e.g. fp-bench grasp")
     p.add_argument("--max-steps", type=int, help="steps per episode (default: the task family's)")
     p.add_argument("--full-episodes", action="store_true", help="run every episode to max steps (default: stop at success)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
@@ -126,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                                layouts=args.layouts, max_steps=args.max_steps,
                                stop_on_success=not args.full_episodes, record=args.record,
                                record_episodes=args.record_episodes, record_failures=args.record_failures,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, trace=args.trace)
         print_summary(summary)
         write_json(args.json, summary)
         return 0

@@ -31,6 +31,7 @@ from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 from flowpolicy.sim_worker.seeding import layout_seed
 from flowpolicy.sim_worker.tasks import Task, resolve_task
+from flowpolicy.sim_worker.trace import Trace
 
 
 class PolicyOutputError(RuntimeError):
@@ -89,7 +90,8 @@ class EpisodeRunner:
             raise PolicyOutputError("policy returned non-finite actions")
         return a
 
-    def run_episode(self, policy, seed: int, episode: int, *, layouts: str = "eval", recorder=None) -> EpisodeResult:
+    def run_episode(self, policy, seed: int, episode: int, *, layouts: str = "eval", recorder=None,
+                    trace=None) -> EpisodeResult:
         ls = layout_seed(seed, episode, layouts)
         t_start = time.perf_counter()
         self.env.reset(ls)
@@ -112,7 +114,10 @@ class EpisodeRunner:
             k = len(actions)
             done = False
             for j, a in enumerate(actions):
+                before = self.env.full_state() if trace is not None else None
                 r = self.env.step(a)
+                if trace is not None:
+                    trace.step(before, r.action)
                 t += 1
                 if r.success and first is None:
                     first = t
@@ -135,6 +140,8 @@ class EpisodeRunner:
             end_episode(first is not None)
         self.steps += t
         self.wall_s += time.perf_counter() - t_start
+        if trace is not None:
+            trace.end_episode(seed, episode, ls, first is not None)
         return EpisodeResult(seed, episode, ls, first is not None, t, first, calls)
 
     def close(self) -> None:
@@ -145,11 +152,16 @@ class EpisodeRunner:
 def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, obs: ObsConfig | None = None,
                  layouts: str = "eval", max_steps: int | None = None, stop_on_success: bool = True,
                  record: str | None = None, record_episodes: int = 1, record_failures: bool = False,
-                 progress: bool = False, episode_ids: list[tuple[int, int]] | None = None, raw: bool = False) -> dict:
+                 progress: bool = False, episode_ids: list[tuple[int, int]] | None = None, raw: bool = False,
+                 trace: str | None = None) -> dict:
     """Run ``episodes`` episodes per seed (or exactly ``episode_ids`` [(seed, i), ...]); JSON-ready summary.
     With ``record``, the video holds the first ``record_episodes`` episodes, or with ``record_failures`` the
-    first that many failed ones (each episode is recorded and dropped if it succeeds)."""
+    first that many failed ones (each episode is recorded and dropped if it succeeds). With ``trace`` (.npz),
+    every step's simulator state and action is written there (flowpolicy.sim_worker.trace)."""
     ids = episode_ids if episode_ids is not None else [(s, i) for s in seeds for i in range(episodes)]
+    if trace is not None and not str(trace).endswith(".npz"):
+        raise ValueError(f"trace {trace}: expected a .npz path")
+    tracer = Trace() if trace is not None else None
     runner = EpisodeRunner(task, obs, max_steps=max_steps, stop_on_success=stop_on_success)
     recorder = None
     if record:
@@ -169,7 +181,7 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
         for s, i in ids:
             rec = recorder if recorder is not None and len(recorded) < record_episodes else None
             mark = rec.mark() if rec is not None else 0
-            results.append(runner.run_episode(policy, s, i, layouts=layouts, recorder=rec))
+            results.append(runner.run_episode(policy, s, i, layouts=layouts, recorder=rec, trace=tracer))
             if rec is not None:
                 if record_failures and results[-1].success:
                     rec.drop_from(mark)
@@ -184,9 +196,12 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
         if recorder is not None:
             recorder.close()
         runner.close()
+    if tracer is not None:
+        tracer.save(trace)
     return summarize(runner, results, policy, seeds=sorted({s for s, _ in ids}), layouts=layouts,
                      record=record if recorded else None, raw=raw) | (
-        {"recorded_episodes": [{"seed": s, "episode": i} for s, i in recorded]} if record else {})
+        {"recorded_episodes": [{"seed": s, "episode": i} for s, i in recorded]} if record else {}) | (
+        {"trace": str(trace)} if trace is not None else {})
 
 
 def summarize(runner: EpisodeRunner, results: list[EpisodeResult], policy, *, seeds, layouts, record,

@@ -1,0 +1,56 @@
+"""What a policy did, step by step: the simulator's state and the executed action of every step of every episode,
+written as one .npz laid out like a collected dataset's arrays, so that the same code reads both.
+
+    full_state   (T, Dfull) float32   the simulator's low-dimensional observation before each step (Metaworld: 39-D)
+    action       (T, Da)    float32   the action executed at that step (clipped to the action box)
+    episode_ends (E,)       int64     cumulative exclusive episode ends, as meta/episode_ends of a dataset
+    seed, episode, layout_seed (E,) int64; success (E,) bool
+
+Written with numpy alone and read back with allow_pickle=False.
+"""
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+
+class Trace:
+    def __init__(self) -> None:
+        self.full_state: list[np.ndarray] = []
+        self.action: list[np.ndarray] = []
+        self.ends: list[int] = []
+        self.episodes: list[tuple[int, int, int, bool]] = []
+
+    def step(self, full_state: np.ndarray, action: np.ndarray) -> None:
+        self.full_state.append(np.asarray(full_state, dtype=np.float32))
+        self.action.append(np.asarray(action, dtype=np.float32))
+
+    def end_episode(self, seed: int, episode: int, layout_seed: int, success: bool) -> None:
+        self.ends.append(len(self.action))
+        self.episodes.append((seed, episode, layout_seed, success))
+
+    def save(self, path: str | Path) -> None:
+        if Path(path).suffix != ".npz":
+            raise ValueError(f"trace {path}: expected a .npz path")
+        seed, episode, layout_seed, success = (np.asarray(c) for c in zip(*self.episodes)) if self.episodes else \
+            (np.zeros(0, np.int64),) * 3 + (np.zeros(0, bool),)
+        np.savez_compressed(path, full_state=np.stack(self.full_state) if self.full_state else np.zeros((0, 0), np.float32),
+                            action=np.stack(self.action) if self.action else np.zeros((0, 0), np.float32),
+                            episode_ends=np.asarray(self.ends, dtype=np.int64), seed=seed.astype(np.int64),
+                            episode=episode.astype(np.int64), layout_seed=layout_seed.astype(np.int64),
+                            success=success.astype(bool))
+
+
+def load_trace(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a written trace; one clear ValueError for a file that is not one."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"trace {path}: not a readable .npz ({e})") from None
+    missing = {"full_state", "action", "episode_ends"} - arrays.keys()
+    if missing:
+        raise ValueError(f"trace {path}: not a trace (no {', '.join(sorted(missing))})")
+    return arrays
