@@ -7,7 +7,8 @@
 Settings are chosen on these probes, never on the evaluation episodes of the results table: the probe trains
 on the matrix's own dataset (the same 10 demos; another --demos or fp-train --n-points collects its own, the
 same layouts first) with the matrix's settings, overridden by the fp-train arguments after `--`, then runs
-`fp-eval --layouts validation` (a layout stream disjoint from both the demo and the evaluation layouts). Each
+`fp-eval --layouts validation` (a layout stream disjoint from both the demo and the evaluation layouts) with a
+--trace of its episodes, whose grasps (fp-bench grasp: where the gripper first closes) the record sums up. Each
 finished probe writes a small JSON under docs/results/probes/, which the results report lists, with commands that
 repeat it exactly (its `probe` command names every fp-train setting, not only the changed ones); a second call
 with the same name reuses the checkpoint and the evaluation. --action-steps N scores the same checkpoint executing
@@ -68,7 +69,27 @@ def dataset_points(data: Path) -> int | None:
 def probe_argvs(run: Run, s: Settings, data: Path, ckpt: Path, out: Path, extra: list[str]) -> tuple[list, list]:
     """-> (fp-train argv, fp-eval argv): the matrix's training command with the extra fp-train arguments."""
     train = override(train_argv(run, replace(s, rollout_episodes=0), data, ckpt), extra)
-    return train, eval_argv(run, s, ckpt, out) + ["--layouts", "validation"]
+    return train, eval_argv(run, s, ckpt, out) + ["--layouts", "validation", "--trace", str(trace_path(out))]
+
+
+def trace_path(out: Path) -> Path:
+    return out.with_suffix(".trace.npz")
+
+
+def grasp_figures(trace: Path, data: Path) -> dict | None:
+    """fp-bench grasp's summaries of the probe's episodes and of its demos; None without a Metaworld trace
+    (an evaluation written before probes kept one)."""
+    from .grasp import demo_rows, summarize, trace_rows
+    lift = 0.02
+    try:
+        out = {"lift_cm": 100 * lift, "policy": summarize(trace_rows(str(trace), lift))}
+    except ValueError:
+        return None
+    try:
+        out["demos"] = summarize(demo_rows(str(data), lift))
+    except ValueError:
+        pass
+    return out
 
 
 def probe_data(task: str, s: Settings, data_work: Path, extra: list[str], demos: int | None) -> tuple[Settings, Path]:
@@ -118,6 +139,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
                           "layout_stream": "validation"},
            "inference_ms_p50": summary["latency_ms"]["p50"], "history": history,
            **({} if action_steps is None else {"action_steps": summary["policy"]["executed_steps"]}),
+           "grasp": grasp_figures(trace_path(out), data),
            "checkpoint": {"path": str(ckpt), "sha256": sha256(ckpt), "data_hash": prov.get("data_hash"),
                           "argmax_search": prov.get("argmax_search")},
            "commands": {"collect": shell("fp-collect", collect_argv(run.task, s, data)),

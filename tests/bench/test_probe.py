@@ -65,7 +65,10 @@ def test_the_probe_scores_the_validation_layouts(root):
                                  ckpt, ckpt.with_suffix(".validation.json"), settings)[0]
     parse = train_cli.build_parser().parse_args
     assert parse(repeated) == parse(train[1:])
-    assert rec["commands"]["eval"].endswith("--layouts validation")
+    trace = root / "probes" / "tiny" / "door-open" / "flowpolicy-s0.validation.trace.npz"
+    assert rec["commands"]["eval"].endswith(f"--layouts validation --trace {trace}") and trace.exists()
+    # the grasps of its episodes are summed up (the toy demos hold no simulator state, so they have none)
+    assert rec["grasp"]["policy"]["all"]["episodes"] == 2 and "demos" not in rec["grasp"]
 
 
 def test_a_second_call_reuses_the_probe_and_other_settings_are_refused(root, capsys):
