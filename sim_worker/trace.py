@@ -34,6 +34,7 @@ class Trace:
     def save(self, path: str | Path) -> None:
         if Path(path).suffix != ".npz":
             raise ValueError(f"trace {path}: expected a .npz path")
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         seed, episode, layout_seed, success = (np.asarray(c) for c in zip(*self.episodes)) if self.episodes else \
             (np.zeros(0, np.int64),) * 3 + (np.zeros(0, bool),)
         np.savez_compressed(path, full_state=np.stack(self.full_state) if self.full_state else np.zeros((0, 0), np.float32),

@@ -11,7 +11,7 @@ from flowpolicy.sim_worker.trace import load_trace
 
 
 def test_the_trace_holds_each_executed_step(tmp_path):
-    path = tmp_path / "t.npz"
+    path = tmp_path / "new" / "t.npz"                                  # its folder is made
     s = run_episodes("button-press-wall", RandomPolicy(4, seed=1), seeds=[0], episodes=2, max_steps=9, trace=str(path))
     t = load_trace(path)
     lengths = [e["length"] for e in s["episodes"]]
