@@ -7,6 +7,9 @@ Reads Metaworld's 39-D simulator state (hand x, y, z at 0:3, the first object's 
 --trace and of a collected dataset (its full_state, action and meta/episode_ends). Per episode: the first step
 whose gripper command (action[3]) closes (> 0), the hand's distance to the object there in x-y and its height
 above it, and whether the object was lifted afterwards (it rose more than --lift cm above where it started).
+Over the episodes: how far the close point follows the object, the least-squares slope of the hand's x (and y)
+there against the object's starting x (and y): 1 when the gripper closes where the object is, 0 when it closes
+at one place whatever the layout.
 """
 from __future__ import annotations
 
@@ -28,13 +31,30 @@ def episodes(full_state: np.ndarray, action: np.ndarray, episode_ends: np.ndarra
 def grasp_of(state: np.ndarray, action: np.ndarray, lift_m: float) -> dict:
     """One episode's first close: {close_step, xy_cm, above_cm, lifted} (close_step None if it never closes)."""
     closes = np.flatnonzero(action[:, 3] > 0)
+    start = [round(100 * float(v), 2) for v in state[0, OBJECT][:2]]
     if len(closes) == 0:
-        return {"close_step": None, "xy_cm": None, "above_cm": None, "lifted": False}
+        return {"close_step": None, "xy_cm": None, "above_cm": None, "lifted": False, "hand_xy_cm": None,
+                "object_start_xy_cm": start}
     t = int(closes[0])
     hand, obj = state[t, HAND], state[t, OBJECT]
     lifted = bool((state[t:, OBJECT][:, 2] - state[0, OBJECT][2]).max() > lift_m)
     return {"close_step": t, "xy_cm": round(100 * float(np.linalg.norm(hand[:2] - obj[:2])), 2),
-            "above_cm": round(100 * float(hand[2] - obj[2]), 2), "lifted": lifted}
+            "above_cm": round(100 * float(hand[2] - obj[2]), 2), "lifted": lifted,
+            "hand_xy_cm": [round(100 * float(v), 2) for v in hand[:2]], "object_start_xy_cm": start}
+
+
+def follows(rows: list[dict]) -> dict | None:
+    """The slope of the close point's x and y against the object's starting x and y, with their spreads (cm);
+    None with fewer than 3 closes."""
+    rs = [r for r in rows if r.get("hand_xy_cm") is not None]
+    if len(rs) < 3:
+        return None
+    hand, obj = np.array([r["hand_xy_cm"] for r in rs]), np.array([r["object_start_xy_cm"] for r in rs])
+    slope = [float(np.polyfit(obj[:, k], hand[:, k], 1)[0]) if obj[:, k].std() > 0 else None for k in range(2)]
+    return {"slope_xy": [None if v is None else round(v, 2) for v in slope],
+            "hand_std_xy_cm": [round(float(v), 2) for v in hand.std(0)],
+            "object_std_xy_cm": [round(float(v), 2) for v in obj.std(0)],
+            "hand_mean_xy_cm": [round(float(v), 2) for v in hand.mean(0)]}
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -44,7 +64,7 @@ def summarize(rows: list[dict]) -> dict:
         return {"episodes": len(rs), "closed": len(xy), "lifted": sum(r["lifted"] for r in rs),
                 "xy_cm_median": round(float(np.median(xy)), 2) if xy else None,
                 "xy_cm_range": [min(xy), max(xy)] if xy else None}
-    out = {"all": part(rows)}
+    out = {"all": part(rows), "follows": follows(rows)}
     if any("success" in r for r in rows):
         out |= {"successes": part([r for r in rows if r.get("success")]),
                 "failures": part([r for r in rows if not r.get("success")])}
