@@ -98,8 +98,8 @@ def demo_rows(path: str, lift_m: float) -> list[dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fp-bench grasp", description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="fp-bench grasp", description=__doc__.split("\n\n")[0],
+                                epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--trace", required=True, help="an fp-eval --trace .npz")
     p.add_argument("--demos", help="a collected dataset (.zarr) to set beside it")
     p.add_argument("--lift", type=float, default=2.0, help="cm the object must rise to count as lifted (default 2)")

@@ -127,7 +127,8 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
     probe = ["--task", run.task, "--method", run.method, "--seed", str(run.seed), "--name", name, "--data-work",
              str(data_work), *(["--demos", str(s.demos)] if demos is not None else []),
              *(["--action-steps", str(action_steps)] if action_steps is not None else []), "--", *without(train, OWN)]
-    rec = {"name": name + act, "task": run.task, "method": run.method, "train_seed": run.seed, "steps": prov["steps_done"],
+    rec = {"name": name + act, "task": run.task, "method": run.method, "train_seed": run.seed,
+           "steps": prov["steps_done"],
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"],
            "demos": prov.get("train_episodes"),
            **flow_settings(header["config"]), "crop": (header.get("obs_meta") or {}).get("crop"),

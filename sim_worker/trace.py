@@ -35,13 +35,12 @@ class Trace:
         if Path(path).suffix != ".npz":
             raise ValueError(f"trace {path}: expected a .npz path")
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        seed, episode, layout_seed, success = (np.asarray(c) for c in zip(*self.episodes)) if self.episodes else \
-            (np.zeros(0, np.int64),) * 3 + (np.zeros(0, bool),)
-        np.savez_compressed(path, full_state=np.stack(self.full_state) if self.full_state else np.zeros((0, 0), np.float32),
-                            action=np.stack(self.action) if self.action else np.zeros((0, 0), np.float32),
-                            episode_ends=np.asarray(self.ends, dtype=np.int64), seed=seed.astype(np.int64),
-                            episode=episode.astype(np.int64), layout_seed=layout_seed.astype(np.int64),
-                            success=success.astype(bool))
+        steps = {"full_state": self.full_state, "action": self.action}
+        per_episode = dict(zip(("seed", "episode", "layout_seed", "success"), list(zip(*self.episodes)) or [()] * 4))
+        np.savez_compressed(
+            path, **{k: np.stack(v) if v else np.zeros((0, 0), np.float32) for k, v in steps.items()},
+            episode_ends=np.asarray(self.ends, dtype=np.int64),
+            **{k: np.asarray(v, dtype=bool if k == "success" else np.int64) for k, v in per_episode.items()})
 
 
 def load_trace(path: str | Path) -> dict[str, np.ndarray]:
