@@ -29,7 +29,8 @@ def episodes(full_state: np.ndarray, action: np.ndarray, episode_ends: np.ndarra
 
 
 def grasp_of(state: np.ndarray, action: np.ndarray, lift_m: float) -> dict:
-    """One episode's first close: {close_step, xy_cm, above_cm, lifted} (close_step None if it never closes)."""
+    """One episode's first close: {close_step, xy_cm, above_cm, lifted, hand_xy_cm, object_start_xy_cm}
+    (close_step and the hand's figures None if it never closes)."""
     closes = np.flatnonzero(action[:, 3] > 0)
     start = [round(100 * float(v), 2) for v in state[0, OBJECT][:2]]
     if len(closes) == 0:
