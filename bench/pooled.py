@@ -45,7 +45,7 @@ def layout_figures(policy, points: np.ndarray, agent_pos: np.ndarray, obj: np.nd
             "feature_change": round(float((feats[0] - feats[1]).norm() / feats[0].norm()), 5)}
 
 
-def run(ckpt_path: str, task_name: str, layouts: str, seeds: list[int], episodes: int, radius_m: float) -> dict:
+def run(ckpt_path: str, task_name: str | None, layouts: str, seeds: list[int], episodes: int, radius_m: float) -> dict:
     import torch
 
     from flowpolicy.policy.checkpoint import load_checkpoint
@@ -56,7 +56,8 @@ def run(ckpt_path: str, task_name: str, layouts: str, seeds: list[int], episodes
     from flowpolicy.sim_worker.tasks import resolve_task
     from flowpolicy.v1.spec import ModelSpec
 
-    ckpt, task = load_checkpoint(ckpt_path), resolve_task(task_name)
+    ckpt = load_checkpoint(ckpt_path)
+    task = resolve_task(task_name or ckpt.task)
     if task.kind != "metaworld":
         raise ValueError(f"{task.name}: pooled reads Metaworld's simulator state (the object's centre at 4:7)")
     policy = ckpt.policy.eval()
@@ -103,11 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     with user_errors("fp-bench pooled"):
         if args.episodes < 1:
             raise ValueError("--episodes must be >= 1")
-        task = args.task
-        if task is None:
-            from flowpolicy.policy.checkpoint import load_checkpoint
-            task = load_checkpoint(args.ckpt).task
-        result = run(args.ckpt, task, args.layouts, parse_seeds(args.seeds), args.episodes, args.radius / 100)
+        result = run(args.ckpt, args.task, args.layouts, parse_seeds(args.seeds), args.episodes, args.radius / 100)
         text = json.dumps(result, indent=2)
         print(json.dumps({k: v for k, v in result.items() if k != "layouts"}, indent=2))
         if args.json:

@@ -31,7 +31,7 @@ from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 from flowpolicy.sim_worker.seeding import layout_seed
 from flowpolicy.sim_worker.tasks import Task, resolve_task
-from flowpolicy.sim_worker.trace import Trace
+from flowpolicy.sim_worker.trace import Trace, check_path
 
 
 class PolicyOutputError(RuntimeError):
@@ -159,8 +159,8 @@ def run_episodes(task: str | Task, policy, *, seeds: list[int], episodes: int, o
     first that many failed ones (each episode is recorded and dropped if it succeeds). With ``trace`` (.npz),
     every step's simulator state and action is written there (flowpolicy.sim_worker.trace)."""
     ids = episode_ids if episode_ids is not None else [(s, i) for s in seeds for i in range(episodes)]
-    if trace is not None and not str(trace).endswith(".npz"):
-        raise ValueError(f"trace {trace}: expected a .npz path")
+    if trace is not None:
+        check_path(trace)
     tracer = Trace() if trace is not None else None
     runner = EpisodeRunner(task, obs, max_steps=max_steps, stop_on_success=stop_on_success)
     recorder = None

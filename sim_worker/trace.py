@@ -16,6 +16,12 @@ from pathlib import Path
 import numpy as np
 
 
+def check_path(path: str | Path) -> None:
+    """Refuses a trace path that is not a .npz before any episode runs."""
+    if Path(path).suffix != ".npz":
+        raise ValueError(f"trace {path}: expected a .npz path")
+
+
 class Trace:
     def __init__(self) -> None:
         self.full_state: list[np.ndarray] = []
@@ -32,8 +38,7 @@ class Trace:
         self.episodes.append((seed, episode, layout_seed, success))
 
     def save(self, path: str | Path) -> None:
-        if Path(path).suffix != ".npz":
-            raise ValueError(f"trace {path}: expected a .npz path")
+        check_path(path)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         steps = {"full_state": self.full_state, "action": self.action}
         per_episode = dict(zip(("seed", "episode", "layout_seed", "success"), list(zip(*self.episodes)) or [()] * 4))
