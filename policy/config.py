@@ -67,6 +67,9 @@ class PolicySpec:
         return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
 
+POINT_POOLINGS = ("max", "max+mean")
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     """DP3 encoder + Diffusion-Policy ConditionalUnet1D sizes."""
@@ -76,8 +79,11 @@ class NetworkConfig:
     n_groups: int = 8
     time_embed_dim: int = 128
     point_dims: tuple[int, ...] = (64, 128, 256)  # per-point MLP widths, then max-pool
-    point_out_dim: int = 64  # projection after max-pool (+ LayerNorm)
+    point_out_dim: int = 64  # projection after the pooling (+ LayerNorm)
     state_dims: tuple[int, ...] = (64, 64)
+    # "max": DP3's max-pool. "max+mean": the max- and the mean-pooled channels side by side (as DGCNN pools),
+    # so that every point, not only each channel's maximum, shapes the condition and gets gradient.
+    point_pooling: str = "max"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
@@ -91,6 +97,8 @@ class NetworkConfig:
                 raise ValueError(f"{name} must not be empty")
             for d in dims:
                 _positive(name, d)
+        if self.point_pooling not in POINT_POOLINGS:
+            raise ValueError(f"point_pooling must be one of {', '.join(POINT_POOLINGS)}, got {self.point_pooling!r}")
         if self.kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
         bad = [d for d in self.down_dims if d % self.n_groups]
@@ -262,11 +270,13 @@ def make_config(
     num_segments: int = ConsistencyConfig.num_segments,
     pair_limit: str = ConsistencyConfig.pair_limit,
     alpha: float = ConsistencyConfig.alpha,
+    point_pooling: str = NetworkConfig.point_pooling,
 ) -> PolicyConfig:
-    """A config from a named preset and the data's observation/action sizes."""
+    """A config from a named preset (its network with `point_pooling`) and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
                                     pair_limit=pair_limit, alpha=alpha)
-    return PolicyConfig(spec=spec, network=PRESETS[preset], consistency=consistency, method=method, preset=preset)
+    network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling)
+    return PolicyConfig(spec=spec, network=network, consistency=consistency, method=method, preset=preset)

@@ -1,4 +1,5 @@
-"""DP3 observation encoder: a per-point MLP with max-pooling, plus a small state MLP.
+"""DP3 observation encoder: a per-point MLP with max-pooling (optionally mean-pooling beside it), plus a small
+state MLP.
 
 Per observation step the encoder produces `point_out_dim + state_dims[-1]` features (64 + 64 = 128 in the
 paper preset); the U-Net is conditioned on the features of all `n_obs_steps` steps, flattened in step order.
@@ -12,19 +13,26 @@ from .config import NetworkConfig
 
 
 class PointEncoder(nn.Module):
-    """xyz (B, N, 3) -> (B, point_out_dim). Max-pooling makes it invariant to point order and count."""
+    """xyz (B, N, 3) -> (B, point_out_dim). Pooling over the points makes it invariant to their order.
+
+    pooling "max": DP3's, the C = point_dims[-1] channels max-pooled. "max+mean": those and the same channels
+    mean-pooled, 2C features into the projection.
+    """
 
     ARGMAX_CHUNK = 16   # clouds per forward pass when finding the arg-max points (docs/training.md)
+    MEAN_GRAD_POINTS = 64   # points per cloud whose gradient stands for the mean's in training (docs/training.md)
 
-    def __init__(self, point_dims: tuple[int, ...], out_dim: int):
+    def __init__(self, point_dims: tuple[int, ...], out_dim: int, pooling: str = "max"):
         super().__init__()
+        self.pooling = pooling
         layers: list[nn.Module] = []
         d_in = 3
         for d in point_dims:
             layers += [nn.Linear(d_in, d), nn.LayerNorm(d), nn.ReLU()]
             d_in = d
         self.mlp = nn.Sequential(*layers)
-        self.projection = nn.Sequential(nn.Linear(d_in, out_dim), nn.LayerNorm(out_dim))
+        pooled = 2 * d_in if pooling == "max+mean" else d_in
+        self.projection = nn.Sequential(nn.Linear(pooled, out_dim), nn.LayerNorm(out_dim))
         self.argmax_backward = True   # False: autograd through the whole cloud (fp-bench train's reference)
         # How the arg-max points are found (their values and gradients stay fp32): "fp32"; "bf16-kernels", in
         # bfloat16 kernels; "bf16-rounded", the same bfloat16 values from fp32 arithmetic on bf16-rounded
@@ -36,30 +44,63 @@ class PointEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.training and self.argmax_backward and torch.is_grad_enabled():
             return self.projection(self._pooled_for_training(points))
+        h = self.mlp(points)
         # max with indices, as DP3's torch.max(x, 1)[0] (amax's backward compares the whole activation again).
-        return self.projection(self.mlp(points).max(dim=-2).values)
+        pooled = h.max(dim=-2).values
+        if self.pooling == "max+mean":
+            pooled = torch.cat([pooled, h.mean(dim=-2)], dim=-1)
+        return self.projection(pooled)
 
     def _pooled_for_training(self, points: torch.Tensor) -> torch.Tensor:
-        """The max-pooled features (B, C) of points (B, N, 3), with autograd through the arg-max points only.
+        """The pooled features (B, C) or, with max+mean, (B, 2C) of points (B, N, 3), with autograd through a
+        few points per cloud only.
 
-        The MLP is per point, so only the points that are some channel's maximum receive any gradient (a
-        small part of the cloud: docs/training.md). The whole cloud runs forward without autograd to find
+        The MLP is per point, so only the points that are some channel's maximum receive any gradient from the
+        max (a small part of the cloud: docs/training.md). The whole cloud runs forward without autograd to find
         them; only those points (unique per cloud) run again with autograd, and each channel takes its value
-        from its own arg-max point. Values and gradients are those of max-pooling the whole cloud, ties aside as with any
-        max; the backward touches only those points' activations.
+        from its own arg-max point. Values and gradients are those of max-pooling the whole cloud, ties aside as
+        with any max; the backward touches only those points' activations.
+
+        The mean's value is the whole cloud's, from the same pass; its gradient is that of the mean over
+        MEAN_GRAD_POINTS points drawn at random per cloud and step (torch's global generator), which is the whole
+        mean's gradient in expectation at a fraction of the backward's cost (docs/training.md).
         """
         b, n = points.shape[:2]
+        with_mean = self.pooling == "max+mean"
         with torch.no_grad():
             # A few clouds at a time, so that each level's activations stay in the CPU's cache.
             autocast = self.argmax_search == "bf16-kernels"
             with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=autocast):
-                arg = torch.cat([self._arg_max_points(chunk) for chunk in points.split(self.ARGMAX_CHUNK)])  # (B, C)
-            key = arg + n * torch.arange(b, device=points.device).unsqueeze(1)    # (B, C) row of (B*N, 3)
-            rows, where = torch.unique(key, return_inverse=True)                  # (M,), (B, C) into rows
-        return self.mlp(points.reshape(b * n, -1)[rows]).gather(0, where)          # (M, C) -> (B, C)
+                found = [self._search(chunk, with_mean) for chunk in points.split(self.ARGMAX_CHUNK)]
+            arg = torch.cat([a for a, _ in found])                                    # (B, C)
+            offset = n * torch.arange(b, device=points.device).unsqueeze(1)
+            key = arg + offset                                                        # (B, C) row of (B*N, 3)
+            if with_mean:
+                drawn = torch.rand(b, n, device=points.device).argsort(dim=1)[:, :self.MEAN_GRAD_POINTS]
+                key = torch.cat([key, drawn + offset], dim=1)                         # (B, C + m)
+            rows, where = torch.unique(key, return_inverse=True)                      # (M,), (B, C [+ m]) into rows
+        h = self.mlp(points.reshape(b * n, -1)[rows])                                 # (M, C)
+        c = h.shape[1]
+        pooled = h.gather(0, where[:, :c])                                            # (B, C)
+        if not with_mean:
+            return pooled
+        drawn_mean = h[where[:, c:]].mean(dim=1)                                      # (B, m, C) -> (B, C)
+        mean = torch.cat([m for _, m in found]).float() + drawn_mean - drawn_mean.detach()
+        return torch.cat([pooled, mean], dim=-1)
+
+    def _search(self, points: torch.Tensor, with_mean: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """points (b, N, 3) -> each channel's arg-max point (b, C) and, with_mean, the channels' mean over the
+        points (b, C), without autograd."""
+        h = self._last_level(points)
+        return h.max(dim=-2).indices, (h.relu().mean(dim=-2) if with_mean else None)
 
     def _arg_max_points(self, points: torch.Tensor) -> torch.Tensor:
         """points (b, N, 3) -> (b, C): the index of each channel's maximum point, without autograd."""
+        return self._last_level(points).max(dim=-2).indices
+
+    def _last_level(self, points: torch.Tensor) -> torch.Tensor:
+        """points (b, N, 3) -> (b, N, C): the MLP's output before its last ReLU, at the search's precision (the
+        last ReLU moves no arg-max), without autograd."""
         h, layers = points, list(self.mlp)
         rounded = self.argmax_search == "bf16-rounded"
         for i in range(0, len(layers), 3):                 # (Linear, LayerNorm, ReLU) per level
@@ -68,8 +109,8 @@ class PointEncoder(nn.Module):
             else:
                 h = layers[i + 1](layers[i](h))
             if i + 3 < len(layers):
-                h = h.relu_()                              # the last ReLU moves no arg-max: skipped
-        return h.max(dim=-2).indices
+                h = h.relu_()
+        return h
 
 
 def _bf16(x: torch.Tensor) -> torch.Tensor:
@@ -106,7 +147,7 @@ class ObsEncoder(nn.Module):
 
     def __init__(self, net: NetworkConfig, state_dim: int):
         super().__init__()
-        self.points = PointEncoder(net.point_dims, net.point_out_dim)
+        self.points = PointEncoder(net.point_dims, net.point_out_dim, net.point_pooling)
         self.state = StateEncoder(state_dim, net.state_dims)
         self.feature_dim = net.obs_feature_dim
 

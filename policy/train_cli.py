@@ -12,8 +12,8 @@ from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
 from .augment import check_state_xyz
-from .config import (DEFAULT_PRESET, PAIR_LIMITS, PREDICTIONS, PRESETS, RECIPES, TARGETS, ConsistencyConfig, PolicySpec,
-                     make_config)
+from .config import (DEFAULT_PRESET, PAIR_LIMITS, POINT_POOLINGS, PREDICTIONS, PRESETS, RECIPES, TARGETS,
+                     ConsistencyConfig, NetworkConfig, PolicySpec, make_config)
 from .cpu_units import bf16_emulated
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
                         "with AMX or AVX512-BF16 and as fast as fp32 on others, where the same bf16 values come "
                         "from fp32 arithmetic (values, gradients, weights and optimizer state stay fp32)")
+    p.add_argument("--point-pooling", default=NetworkConfig.point_pooling, choices=POINT_POOLINGS,
+                   help="how the point encoder pools its per-point channels: max (DP3's; only each channel's "
+                        "maximum point shapes the condition) or max+mean (the mean beside it: every point does; "
+                        "its gradient is drawn from 64 points per cloud; docs/training.md)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
@@ -136,7 +140,8 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
                              action_dim=data.data["action"].shape[1], method=args.method, target=args.target,
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
                              pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon,
-                             n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps)
+                             n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps,
+                             point_pooling=args.point_pooling)
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps
