@@ -123,3 +123,68 @@ def test_a_bf16_network_runs_in_bf16_end_to_end():
         ref = folded.predict_action(pts, pos, noise=noise)
         out = low.predict_action(pts.bfloat16(), pos.bfloat16(), noise=noise.bfloat16())
     assert out.dtype == torch.bfloat16 and 0 < (out.float() - ref).abs().max() < 0.1
+
+
+def _mean_encoder(m: int) -> PointEncoder:
+    torch.manual_seed(0)
+    enc = PointEncoder((16, 32), 8, pooling="max+mean").train()
+    enc.MEAN_GRAD_POINTS = m
+    return enc
+
+
+def _reference_max_mean(enc: PointEncoder, pts: torch.Tensor) -> torch.Tensor:
+    h = enc.mlp(pts)
+    return enc.projection(torch.cat([h.amax(dim=-2), h.mean(dim=-2)], dim=-1))
+
+
+@pytest.mark.parametrize("clouds", [3, PointEncoder.ARGMAX_CHUNK + 5])
+def test_max_mean_training_pooling_has_the_whole_clouds_value_and_with_every_point_drawn_its_gradient(clouds):
+    # A loss linear in the output: a sum of squares after the projection's LayerNorm cancels to near nothing,
+    # so float noise in the summation order of the mean (one pass against chunks of clouds) would dominate.
+    enc = _mean_encoder(m=200)
+    pts = torch.randn(clouds, 200, 3)
+    probe = torch.randn(clouds, 8)
+    ref = _reference_max_mean(enc, pts)
+    ref_grads = torch.autograd.grad((ref * probe).sum(), list(enc.parameters()))
+    out = enc(pts)
+    grads = torch.autograd.grad((out * probe).sum(), list(enc.parameters()))
+    assert enc.projection[0].in_features == 2 * 32
+    assert torch.allclose(out, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(grads, ref_grads):
+        assert torch.allclose(g, r, rtol=1e-4, atol=1e-5)
+    with torch.no_grad():                                   # evaluation pools the whole cloud both ways
+        assert torch.allclose(enc.eval()(pts), ref, atol=1e-6)
+
+
+def test_max_mean_training_gradient_drawn_from_a_few_points_is_the_whole_means_in_expectation():
+    enc = _mean_encoder(m=16)
+    pts = torch.randn(2, 128, 3)
+    probe = torch.randn(2, 8)
+    ref = torch.autograd.grad((_reference_max_mean(enc, pts) * probe).sum(), enc.mlp[0].weight)[0]
+    draws = []
+    for seed in range(300):
+        torch.manual_seed(seed)
+        out = enc(pts)
+        assert torch.allclose(out, _reference_max_mean(enc, pts), rtol=1e-5, atol=1e-6)   # value: never drawn
+        draws.append(torch.autograd.grad((out * probe).sum(), enc.mlp[0].weight)[0])
+    draws = torch.stack(draws)
+    one_off = (draws[0] - ref).norm() / ref.norm()
+    mean_off = (draws.mean(0) - ref).norm() / ref.norm()
+    assert one_off > 0.01                                   # a single draw is not the whole gradient ...
+    assert mean_off < one_off / 4                           # ... their average converges to it
+
+
+def test_mean_pooling_lets_a_point_that_wins_no_channel_move_the_features():
+    torch.manual_seed(0)
+    pts = torch.randn(1, 300, 3)
+    for pooling, moves in (("max", False), ("max+mean", True)):
+        torch.manual_seed(1)
+        enc = PointEncoder((16, 32), 8, pooling=pooling).eval()
+        with torch.no_grad():
+            winners = set(enc._arg_max_points(pts)[0].tolist())
+            quiet = next(i for i in range(300) if i not in winners)
+            moved = pts.clone()
+            moved[0, quiet] *= 0.9                          # stays inside the cloud: wins no channel after either
+            assert quiet not in set(enc._arg_max_points(moved)[0].tolist())
+            change = (enc(pts) - enc(moved)).abs().max().item()
+        assert (change > 1e-6) == moves, (pooling, change)

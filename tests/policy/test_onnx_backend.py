@@ -10,15 +10,16 @@ from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy, _example
 from flowpolicy.policy.policy import Policy
 
 
-def _policy(method: str, prediction: str = "velocity") -> Policy:
+def _policy(method: str, prediction: str = "velocity", pooling: str = "max") -> Policy:
     torch.manual_seed(0)
     return Policy(make_config("tiny", n_points=64, state_dim=5, action_dim=3, method=method,
-                              prediction=prediction)).eval()
+                              prediction=prediction, point_pooling=pooling)).eval()
 
 
-@pytest.mark.parametrize("method, prediction", [("flowpolicy", "velocity"), ("flowpolicy", "sample"), ("ddim", "velocity")])
-def test_onnx_equals_torch(method, prediction):
-    policy = fold_policy(_policy(method, prediction))
+@pytest.mark.parametrize("method, prediction, pooling", [("flowpolicy", "velocity", "max"), ("flowpolicy", "sample", "max"),
+                                                         ("ddim", "velocity", "max"), ("flowpolicy", "velocity", "max+mean")])
+def test_onnx_equals_torch(method, prediction, pooling):
+    policy = fold_policy(_policy(method, prediction, pooling))
     onnx = OnnxPolicy.build(policy, threads=1)  # build() itself checks batches 1 and 3
     inputs = _example(policy, 5, seed=7)
     with torch.inference_mode():

@@ -129,13 +129,29 @@ def test_fp_train_history_and_chunk_reach_the_checkpoint(toy, tmp_path, capsys):
     assert not (tmp_path / "n.pt").exists()
 
 
+def test_fp_train_point_pooling_reaches_the_checkpoint(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "3",
+                           "--batch-size", "8", "--point-pooling", "max+mean", "--no-progress"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.config.network.point_pooling == "max+mean"
+    assert ck.policy.encoder.points.projection[0].in_features == 2 * PRESETS["tiny"].point_dims[-1]
+    with torch.inference_mode():
+        a = ck.policy.predict_action(torch.randn(2, 2, 32, 3), torch.randn(2, 2, 9))
+    assert a.shape == (2, 3, 4) and torch.isfinite(a).all()
+    with pytest.raises(SystemExit):
+        train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--point-pooling", "mean"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
 def _weights(path):
     return load_checkpoint(path).policy.state_dict()
 
 
-def test_training_is_deterministic_and_resume_continues_exactly(toy, tmp_path):
+@pytest.mark.parametrize("pooling", ["max", "max+mean"])   # max+mean draws points from torch's global generator
+def test_training_is_deterministic_and_resume_continues_exactly(toy, tmp_path, pooling):
     data = read_dataset(toy)
-    cfg = make_config("tiny", n_points=32, state_dim=9, action_dim=4)
+    cfg = make_config("tiny", n_points=32, state_dim=9, action_dim=4, point_pooling=pooling)
     full = TrainConfig(steps=12, batch_size=16, warmup_steps=2, ckpt_every=6, eval_every=6)
     a = train(data, cfg, full, tmp_path / "a.pt", task="toy", progress=False)
     b = train(data, cfg, full, tmp_path / "b.pt", task="toy", progress=False)
