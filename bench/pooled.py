@@ -3,8 +3,9 @@
     fp-bench pooled --ckpt bin-picking.pt --task bin-picking --layouts validation --episodes 10 --json pooled.json
 
 The DP3 encoder max-pools a per-point MLP over the cloud, so a point shapes the condition only where it is some
-channel's maximum. Per layout (Metaworld; the object's centre is the simulator state's 4:7): the cloud's points
-within --radius cm of the object, the share of the pooled channels whose maximum is one of them, and what the
+channel's maximum (with `fp-train --point-pooling max+mean`, every point also shapes the mean-pooled copies of
+those channels). Per layout (Metaworld; the object's centre is the simulator state's 4:7): the cloud's points
+within --radius cm of the object, the share of the max-pooled channels whose maximum is one of them, and what the
 policy does without them: each replaced by a copy of another point of the cloud (the same cloud size), the
 largest change of the executed actions (same noise) and of the pooled features (relative to their norm).
 """
@@ -78,7 +79,8 @@ def run(ckpt_path: str, task_name: str | None, layouts: str, seeds: list[int], e
     med = {k: float(np.median([r[k] for r in rows])) for k in ("object_points", "channels_won", "action_change",
                                                                "feature_change")}
     return {"ckpt": ckpt_path, "task": task.name, "method": ckpt.method, "layout_stream": layouts, "seeds": seeds,
-            "radius_cm": 100 * radius_m, "channels": int(policy.encoder.points.projection[0].in_features),
+            "radius_cm": 100 * radius_m, "channels": int(policy.encoder.points.mlp[-3].out_features),
+            "pooling": policy.encoder.points.pooling,
             "median": med, "layouts_with_object_in_any_channel": sum(r["channels_won"] > 0 for r in rows),
             "layouts": rows, "torch_threads": torch.get_num_threads()}
 

@@ -13,6 +13,8 @@ drifts during the run moves them alike. Candidates (`CANDIDATES`: `TrainConfig.k
   fast-bf16-native   fast-bf16 in bfloat16 kernels on any CPU (emulated where it has no bf16 units)
   fast-bf16-rounded  fast-bf16 in fp32 arithmetic on bf16-rounded values on any CPU
   autocast-bf16  fast, every forward pass under bfloat16 autocast (slower: not an fp-train option)
+  fast-bf16-meanpool  fast-bf16 with the point encoder's channels mean-pooled beside the max (fp-train
+              --point-pooling max+mean: another network, so its held-out MSE is its own, not the same curve)
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ CANDIDATES = {
     "fast-bf16-native": {"kernels": "fast", "precision": "bf16-native"},
     "fast-bf16-rounded": {"kernels": "fast", "precision": "bf16-rounded"},
     "autocast-bf16": {"kernels": "fast", "precision": "bf16-autocast"},
+    "fast-bf16-meanpool": {"kernels": "fast", "precision": "bf16", "point_pooling": "max+mean"},
 }
 
 
@@ -60,11 +63,13 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
         n_points = min(n_points, replay.data["point_cloud"].shape[1])
         for preset in presets:
             for method in methods:
-                cfg = make_config(preset, n_points=n_points, state_dim=replay.data["state"].shape[1],
-                                  action_dim=replay.data["action"].shape[1], method=method)
                 def timed(name: str, n: int, eval_every_: int):
+                    settings = dict(CANDIDATES[name])
+                    cfg = make_config(preset, n_points=n_points, state_dim=replay.data["state"].shape[1],
+                                      action_dim=replay.data["action"].shape[1], method=method,
+                                      point_pooling=settings.pop("point_pooling", "max"))
                     tc = TrainConfig(steps=n, batch_size=batch_size, lr=lr, warmup_steps=min(200, n // 10),
-                                     val_episodes=1, ckpt_every=n, eval_every=eval_every_, **CANDIDATES[name])
+                                     val_episodes=1, ckpt_every=n, eval_every=eval_every_, **settings)
                     return train(replay, cfg, tc, Path(tmp) / f"{preset}-{method}-{name}.pt", task="synthetic",
                                  progress=False)
 

@@ -9,6 +9,7 @@ import pytest
 
 from flowpolicy.bench import cli, pooled
 from flowpolicy.policy.checkpoint import load_checkpoint
+from tests.helpers import make_tiny_policy
 
 
 def test_without_object_replaces_its_points_by_others():
@@ -29,6 +30,16 @@ def test_a_point_far_out_wins_channels_and_moves_the_action(tiny_checkpoint):
     assert far["object_points"] == 1 and far["channels_won"] > 0 and far["action_change"] > 0
     inside = pooled.layout_figures(policy, cloud, state, np.array([9.0, 9, 9], np.float32), radius_m=0.01)
     assert inside == {"object_points": 0, "channels_won": 0.0, "action_change": 0.0, "feature_change": 0.0}
+
+
+def test_with_mean_pooling_an_object_that_wins_no_channel_still_moves_the_action():
+    cloud = np.random.default_rng(0).uniform(-0.1, 0.1, (64, 3)).astype(np.float32)
+    cloud[:3] = 0.005 * np.eye(3)                                     # a small object in the middle of the cloud
+    for pooling, moves in (("max", False), ("max+mean", True)):
+        r = pooled.layout_figures(make_tiny_policy(point_pooling=pooling), cloud, np.zeros(9, np.float32),
+                                  np.zeros(3, np.float32), radius_m=0.01)
+        assert (r["object_points"], r["channels_won"]) == (3, 0.0)
+        assert (r["action_change"] > 0) == moves, pooling
 
 
 def test_the_cli_reads_layouts_of_a_metaworld_task(tiny_checkpoint, tmp_path, capsys):
