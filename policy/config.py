@@ -78,7 +78,7 @@ class NetworkConfig:
     kernel_size: int = 5
     n_groups: int = 8
     time_embed_dim: int = 128
-    point_dims: tuple[int, ...] = (64, 128, 256)  # per-point MLP widths, then max-pool
+    point_dims: tuple[int, ...] = (64, 128, 256)  # per-point MLP widths, then pooled over the points
     point_out_dim: int = 64  # projection after the pooling (+ LayerNorm)
     state_dims: tuple[int, ...] = (64, 64)
     # "max": DP3's max-pool. "max+mean": the max- and the mean-pooled channels side by side (as DGCNN pools),
