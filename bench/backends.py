@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from flowpolicy.policy.allocator import release_freed_memory
+from flowpolicy.policy.cpu_units import int8_dot_emulated
 from flowpolicy.policy.fold import fold_policy
 from flowpolicy.policy.onnx_backend import OnnxPolicy, export_onnx, open_session
 from flowpolicy.policy.openvino_backend import LowPrecisionError, OpenVinoPolicy
@@ -67,7 +68,8 @@ def _ort_int8_dynamic(folded):
     with tempfile.TemporaryDirectory() as d:
         src, dst = Path(d, "fp32.onnx"), Path(d, "int8.onnx")
         src.write_bytes(export_onnx(folded))
-        quantize_dynamic(src, dst, weight_type=QuantType.QInt8)
+        # 7-bit weights where the CPU has no VNNI, as ONNX Runtime advises: its u8 x s8 kernels there saturate
+        quantize_dynamic(src, dst, weight_type=QuantType.QInt8, reduce_range=int8_dot_emulated())
         session = open_session(dst.read_bytes())  # the same session options as the onnx backend's
     return lambda p, a, n: session.run(None, {"points": p, "agent_pos": a, "noise": n})[0]
 

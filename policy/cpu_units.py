@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-UNITS = ("avx512_bf16", "amx_bf16", "avx512_vnni", "amx_int8")
+UNITS = ("avx512_bf16", "amx_bf16", "avx512_vnni", "avx_vnni", "amx_int8")
 BF16_UNITS = ("avx512_bf16", "amx_bf16")
+INT8_DOT_UNITS = ("avx512_vnni", "avx_vnni", "amx_int8")
 
 
 def first_processor(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str] | None:
@@ -33,3 +34,11 @@ def bf16_emulated(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """True where the CPU is known to lack bf16 units; False where it has them or its flags are unknown."""
     units = cpu_units(cpuinfo)
     return units is not None and not any(u in units for u in BF16_UNITS)
+
+
+def int8_dot_emulated(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """True where the CPU is known to lack int8 dot-product units (VNNI, AMX-INT8): there x86 int8 kernels
+    multiply u8 by s8 with VPMADDUBSW, whose 16-bit sums of pairs can saturate; False where it has them or its
+    flags are unknown."""
+    units = cpu_units(cpuinfo)
+    return units is not None and not any(u in units for u in INT8_DOT_UNITS)
