@@ -32,13 +32,16 @@ def cpu_units(cpuinfo: Path = Path("/proc/cpuinfo")) -> list[str] | None:
 
 def bf16_emulated(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """True where the CPU is known to lack bf16 units; False where it has them or its flags are unknown."""
-    units = cpu_units(cpuinfo)
-    return units is not None and not any(u in units for u in BF16_UNITS)
+    return _known_to_lack(BF16_UNITS, cpuinfo)
 
 
 def int8_dot_emulated(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """True where the CPU is known to lack int8 dot-product units (VNNI, AMX-INT8): there x86 int8 kernels
     multiply u8 by s8 with VPMADDUBSW, whose 16-bit sums of pairs can saturate; False where it has them or its
     flags are unknown."""
+    return _known_to_lack(INT8_DOT_UNITS, cpuinfo)
+
+
+def _known_to_lack(group: tuple[str, ...], cpuinfo: Path) -> bool:
     units = cpu_units(cpuinfo)
-    return units is not None and not any(u in units for u in INT8_DOT_UNITS)
+    return units is not None and not any(u in units for u in group)
