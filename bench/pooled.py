@@ -80,7 +80,7 @@ def run(ckpt_path: str, task_name: str | None, layouts: str, seeds: list[int], e
                                                                "feature_change")}
     return {"ckpt": ckpt_path, "task": task.name, "method": ckpt.method, "layout_stream": layouts, "seeds": seeds,
             "radius_cm": 100 * radius_m, "channels": ckpt.config.network.point_dims[-1],
-            "pooling": ckpt.config.network.point_pooling,
+            "pooling": ckpt.config.network.point_pooling, "encoding": ckpt.config.network.point_encoding,
             "median": med, "layouts_with_object_in_any_channel": sum(r["channels_won"] > 0 for r in rows),
             "layouts": rows, "torch_threads": torch.get_num_threads()}
 

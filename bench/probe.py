@@ -136,6 +136,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
            "train_seconds": prov["train_seconds"], "precision": tc.get("precision", "fp32"),
            "augment_shift": tc.get("augment_shift", 0.0),
            "point_pooling": header["config"]["network"].get("point_pooling", "max"),
+           "point_encoding": header["config"]["network"].get("point_encoding", "xyz"),
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
                           "layout_stream": "validation"},

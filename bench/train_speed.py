@@ -38,6 +38,7 @@ CANDIDATES = {
     "fast-bf16-rounded": {"kernels": "fast", "precision": "bf16-rounded"},
     "autocast-bf16": {"kernels": "fast", "precision": "bf16-autocast"},
     "fast-bf16-meanpool": {"kernels": "fast", "precision": "bf16", "point_pooling": "max+mean"},
+    "fast-bf16-fourier": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier"},
 }
 
 
@@ -67,7 +68,8 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
                     settings = dict(CANDIDATES[name])
                     cfg = make_config(preset, n_points=n_points, state_dim=replay.data["state"].shape[1],
                                       action_dim=replay.data["action"].shape[1], method=method,
-                                      point_pooling=settings.pop("point_pooling", "max"))
+                                      point_pooling=settings.pop("point_pooling", "max"),
+                                      point_encoding=settings.pop("point_encoding", "xyz"))
                     tc = TrainConfig(steps=n, batch_size=batch_size, lr=lr, warmup_steps=min(200, n // 10),
                                      val_episodes=1, ckpt_every=n, eval_every=eval_every_, **settings)
                     return train(replay, cfg, tc, Path(tmp) / f"{preset}-{method}-{name}.pt", task="synthetic",

@@ -68,6 +68,7 @@ class PolicySpec:
 
 
 POINT_POOLINGS = ("max", "max+mean")
+POINT_ENCODINGS = ("xyz", "fourier")
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,10 @@ class NetworkConfig:
     # "max": DP3's max-pool. "max+mean": the max- and the mean-pooled channels side by side (as DGCNN pools),
     # so that every point, not only each channel's maximum, shapes the condition and gets gradient.
     point_pooling: str = "max"
+    # What the per-point MLP sees of each point: "xyz", DP3's; "fourier", xyz beside sin/cos(2^k pi xyz) for
+    # k < FOURIER_OCTAVES (encoder.py), so that a channel can respond to one place of the scene, not only to
+    # an extreme of it (docs/training.md).
+    point_encoding: str = "xyz"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
@@ -99,6 +104,9 @@ class NetworkConfig:
                 _positive(name, d)
         if self.point_pooling not in POINT_POOLINGS:
             raise ValueError(f"point_pooling must be one of {', '.join(POINT_POOLINGS)}, got {self.point_pooling!r}")
+        if self.point_encoding not in POINT_ENCODINGS:
+            raise ValueError(f"point_encoding must be one of {', '.join(POINT_ENCODINGS)}, "
+                             f"got {self.point_encoding!r}")
         if self.kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
         bad = [d for d in self.down_dims if d % self.n_groups]
@@ -271,12 +279,14 @@ def make_config(
     pair_limit: str = ConsistencyConfig.pair_limit,
     alpha: float = ConsistencyConfig.alpha,
     point_pooling: str = NetworkConfig.point_pooling,
+    point_encoding: str = NetworkConfig.point_encoding,
 ) -> PolicyConfig:
-    """A config from a named preset (its network with `point_pooling`) and the data's observation/action sizes."""
+    """A config from a named preset (its network with `point_pooling` and `point_encoding`) and the data's
+    observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
                                     pair_limit=pair_limit, alpha=alpha)
-    network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling)
+    network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling, point_encoding=point_encoding)
     return PolicyConfig(spec=spec, network=network, consistency=consistency, method=method, preset=preset)

@@ -1,5 +1,5 @@
-"""DP3 observation encoder: a per-point MLP with max-pooling (optionally mean-pooling beside it), plus a small
-state MLP.
+"""DP3 observation encoder: a per-point MLP with max-pooling (optionally mean-pooling beside it, optionally on
+Fourier features of the points), plus a small state MLP.
 
 Per observation step the encoder produces `point_out_dim + state_dims[-1]` features (64 + 64 = 128 in the
 paper preset); the U-Net is conditioned on the features of all `n_obs_steps` steps, flattened in step order.
@@ -12,21 +12,39 @@ from torch import nn
 from .config import NetworkConfig
 
 
+FOURIER_OCTAVES = 6   # frequencies pi * 2^k, k < 6: wavelengths from 2 m down to 6.25 cm, a small object's size
+
+
+class FourierFeatures(nn.Module):
+    """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each."""
+
+    def __init__(self, octaves: int = FOURIER_OCTAVES):
+        super().__init__()
+        self.register_buffer("frequencies", torch.pi * 2.0 ** torch.arange(octaves), persistent=False)
+        self.out_dim = 3 + 6 * octaves
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        angles = (xyz.unsqueeze(-1) * self.frequencies).flatten(-2)       # (..., 3 * octaves), xyz-major
+        return torch.cat([xyz, angles.sin(), angles.cos()], dim=-1)
+
+
 class PointEncoder(nn.Module):
     """xyz (B, N, 3) -> (B, point_out_dim). Pooling over the points makes it invariant to their order.
 
     pooling "max": DP3's, the C = point_dims[-1] channels max-pooled. "max+mean": those and the same channels
-    mean-pooled, 2C features into the projection.
+    mean-pooled, 2C features into the projection. encoding "xyz": the MLP sees the coordinates (DP3's);
+    "fourier": FourierFeatures of them.
     """
 
     ARGMAX_CHUNK = 16   # clouds per forward pass when finding the arg-max points (docs/training.md)
     MEAN_GRAD_POINTS = 64   # points per cloud whose gradient stands for the mean's in training (docs/training.md)
 
-    def __init__(self, point_dims: tuple[int, ...], out_dim: int, pooling: str = "max"):
+    def __init__(self, point_dims: tuple[int, ...], out_dim: int, pooling: str = "max", encoding: str = "xyz"):
         super().__init__()
         self.pooling = pooling
+        self.embed = FourierFeatures() if encoding == "fourier" else nn.Identity()
         layers: list[nn.Module] = []
-        d_in = 3
+        d_in = self.embed.out_dim if encoding == "fourier" else 3
         for d in point_dims:
             layers += [nn.Linear(d_in, d), nn.LayerNorm(d), nn.ReLU()]
             d_in = d
@@ -44,7 +62,7 @@ class PointEncoder(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.training and self.argmax_backward and torch.is_grad_enabled():
             return self.projection(self._pooled_for_training(points))
-        h = self.mlp(points)
+        h = self.mlp(self.embed(points))
         # max with indices, as DP3's torch.max(x, 1)[0] (amax's backward compares the whole activation again).
         pooled = h.max(dim=-2).values
         if self.pooling == "max+mean":
@@ -79,7 +97,7 @@ class PointEncoder(nn.Module):
                 drawn = torch.rand(b, n, device=points.device).argsort(dim=1)[:, :self.MEAN_GRAD_POINTS]
                 key = torch.cat([key, drawn + offset], dim=1)                         # (B, C + m)
             rows, where = torch.unique(key, return_inverse=True)                      # (M,), (B, C [+ m]) into rows
-        h = self.mlp(points.reshape(b * n, -1)[rows])                                 # (M, C)
+        h = self.mlp(self.embed(points.reshape(b * n, -1)[rows]))                     # (M, C)
         c = h.shape[1]
         pooled = h.gather(0, where[:, :c])                                            # (B, C)
         if not with_mean:
@@ -101,7 +119,7 @@ class PointEncoder(nn.Module):
     def _last_level(self, points: torch.Tensor) -> torch.Tensor:
         """points (b, N, 3) -> (b, N, C): the MLP's output before its last ReLU, at the search's precision (the
         last ReLU moves no arg-max), without autograd."""
-        h, layers = points, list(self.mlp)
+        h, layers = self.embed(points), list(self.mlp)
         rounded = self.argmax_search == "bf16-rounded"
         for i in range(0, len(layers), 3):                 # (Linear, LayerNorm, ReLU) per level
             if rounded:
@@ -147,7 +165,7 @@ class ObsEncoder(nn.Module):
 
     def __init__(self, net: NetworkConfig, state_dim: int):
         super().__init__()
-        self.points = PointEncoder(net.point_dims, net.point_out_dim, net.point_pooling)
+        self.points = PointEncoder(net.point_dims, net.point_out_dim, net.point_pooling, net.point_encoding)
         self.state = StateEncoder(state_dim, net.state_dims)
         self.feature_dim = net.obs_feature_dim
 

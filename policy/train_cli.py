@@ -12,8 +12,8 @@ from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
 from .augment import check_state_xyz
-from .config import (DEFAULT_PRESET, PAIR_LIMITS, POINT_POOLINGS, PREDICTIONS, PRESETS, RECIPES, TARGETS,
-                     ConsistencyConfig, NetworkConfig, PolicySpec, make_config)
+from .config import (DEFAULT_PRESET, PAIR_LIMITS, POINT_ENCODINGS, POINT_POOLINGS, PREDICTIONS, PRESETS, RECIPES,
+                     TARGETS, ConsistencyConfig, NetworkConfig, PolicySpec, make_config)
 from .cpu_units import bf16_emulated
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
@@ -99,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the point encoder pools its per-point channels: max (DP3's; only each channel's "
                         "maximum point shapes the condition) or max+mean (the mean beside it: every point does; "
                         "its gradient is drawn from 64 points per cloud; docs/training.md)")
+    p.add_argument("--point-encoding", default=NetworkConfig.point_encoding, choices=POINT_ENCODINGS,
+                   help="what the per-point MLP sees: xyz (DP3's) or fourier (xyz and sin/cos of pi 2^k xyz, "
+                        "k < 6, so that a channel can answer to one place in the scene; docs/training.md)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
@@ -141,7 +144,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
                              pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon,
                              n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps,
-                             point_pooling=args.point_pooling)
+                             point_pooling=args.point_pooling, point_encoding=args.point_encoding)
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps

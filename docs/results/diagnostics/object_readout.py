@@ -1,0 +1,114 @@
+"""Can a point encoder read where the object is? For --layouts layouts of a task (the validation stream), the
+first frame's cloud from the observation pipeline and the object's xy from the simulator's state (Metaworld's
+obs[4:6]); each encoder (the policy's per-point MLP widths, pooled over the points, then a linear head) is
+trained to regress the object's xy from the cloud alone on the first layouts and scored on the rest (held-out
+RMSE in cm beside the spread of the xy itself, which predicting the mean scores). An encoder that cannot do
+this when told to cannot condition a policy on it. Prints JSON.
+
+    MUJOCO_GL=egl python docs/results/diagnostics/object_readout.py --task bin-picking [--layouts 400] > r.json
+
+Encoders: "xyz-max" (DP3's: MLP on xyz, max-pooled), "xyz-max+mean", "fourier-max" (the MLP on xyz and
+sin/cos(2^k pi xyz), k < --octaves, max-pooled).
+"""
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowpolicy.sim_worker.envs import make_env
+from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
+from flowpolicy.sim_worker.seeding import layout_seed
+
+WIDTHS = (64, 128, 256)
+
+
+class Readout(nn.Module):
+    """points (B, N, 3) -> object xy (B, 2), standardised."""
+
+    def __init__(self, encoding: str, pooling: str, octaves: int):
+        super().__init__()
+        self.encoding, self.pooling, self.octaves = encoding, pooling, octaves
+        d_in = 3 + (6 * octaves if encoding == "fourier" else 0)
+        layers: list[nn.Module] = []
+        for d in WIDTHS:
+            layers += [nn.Linear(d_in, d), nn.LayerNorm(d), nn.ReLU()]
+            d_in = d
+        self.mlp = nn.Sequential(*layers)
+        pooled = 2 * d_in if pooling == "max+mean" else d_in
+        self.head = nn.Sequential(nn.Linear(pooled, 64), nn.LayerNorm(64), nn.Linear(64, 2))
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        x = points
+        if self.encoding == "fourier":
+            scaled = points.unsqueeze(-1) * (math.pi * 2.0 ** torch.arange(self.octaves))   # (B, N, 3, K)
+            x = torch.cat([points, scaled.sin().flatten(-2), scaled.cos().flatten(-2)], dim=-1)
+        h = self.mlp(x)
+        pooled = h.max(dim=-2).values
+        if self.pooling == "max+mean":
+            pooled = torch.cat([pooled, h.mean(dim=-2)], dim=-1)
+        return self.head(pooled)
+
+
+def first_frames(task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n layouts of the validation stream -> clouds (n, N, 3) and the object's xy (n, 2)."""
+    env = make_env(task)
+    pipeline = ObservationPipeline(env, ObsConfig.for_task(task))
+    clouds, xy = [], []
+    for i in range(n):
+        env.reset(layout_seed(0, i, "validation"))
+        clouds.append(pipeline.observe().points)
+        xy.append(env.full_state()[4:6])
+    pipeline.close()
+    env.close()
+    return np.stack(clouds).astype(np.float32), np.stack(xy).astype(np.float32)
+
+
+def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: int, octaves: int) -> dict:
+    encoding, pooling = name.split("-")
+    torch.manual_seed(0)
+    model = Readout(encoding, pooling, octaves)
+    mean, std = xy[:n_train].mean(0), xy[:n_train].std(0)
+    target = (xy - mean) / std
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        batch = torch.randint(0, n_train, (32,))
+        loss = nn.functional.mse_loss(model(clouds[batch]), target[batch])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        predicted = model(clouds) * std + mean
+    err = (predicted - xy).square().sum(-1)                                # (n,) squared cm / 1e4
+    return {"encoder": name, "train_rmse_cm": round(100 * err[:n_train].mean().sqrt().item(), 2),
+            "heldout_rmse_cm": round(100 * err[n_train:].mean().sqrt().item(), 2),
+            "fit_s": round(time.perf_counter() - t0, 1)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--task", default="bin-picking")
+    p.add_argument("--layouts", type=int, default=400)
+    p.add_argument("--heldout", type=int, default=100)
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--octaves", type=int, default=6)
+    p.add_argument("--encoders", default="xyz-max,xyz-max+mean,fourier-max")
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    clouds, xy = first_frames(args.task, args.layouts)
+    n_train = args.layouts - args.heldout
+    spread = 100 * float(np.sqrt(((xy[n_train:] - xy[:n_train].mean(0)) ** 2).sum(-1).mean()))
+    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps, args.octaves)
+               for name in args.encoders.split(",")]
+    print(json.dumps({"task": args.task, "layouts": args.layouts, "heldout": args.heldout, "steps": args.steps,
+                      "octaves": args.octaves, "points": int(clouds.shape[1]),
+                      "predict_the_mean_rmse_cm": round(spread, 2), "encoders": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
