@@ -16,16 +16,21 @@ FOURIER_OCTAVES = 6   # frequencies pi * 2^k, k < 6: wavelengths from 2 m down t
 
 
 class FourierFeatures(nn.Module):
-    """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each."""
+    """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each.
+
+    Computed in float32 whatever the network's dtype, returned in the input's: angles reach about 100 rad
+    (2^5 pi rad / m), where bfloat16's spacing is half a radian.
+    """
 
     def __init__(self, octaves: int = FOURIER_OCTAVES):
         super().__init__()
-        self.register_buffer("frequencies", torch.pi * 2.0 ** torch.arange(octaves), persistent=False)
+        self.octaves = octaves
         self.out_dim = 3 + 6 * octaves
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
-        angles = (xyz.unsqueeze(-1) * self.frequencies).flatten(-2)       # (..., 3 * octaves), xyz-major
-        return torch.cat([xyz, angles.sin(), angles.cos()], dim=-1)
+        frequencies = torch.pi * 2.0 ** torch.arange(self.octaves, device=xyz.device, dtype=torch.float32)
+        angles = (xyz.float().unsqueeze(-1) * frequencies).flatten(-2)     # (..., 3 * octaves), xyz-major
+        return torch.cat([xyz.float(), angles.sin(), angles.cos()], dim=-1).to(xyz.dtype)
 
 
 class PointEncoder(nn.Module):

@@ -1,9 +1,11 @@
 """The point encoder's training pass (forward + backward) on 128 clouds of 512 points, cpu-small widths, side by
 side: max-pooling; max+mean with the drawn mean's rows gathered as (B, m, C) (kept: its backward scatters) or
-summed by cloud with index_add (its backward a gather); max+mean with autograd through the whole cloud. Prints
-the median ms of 30 interleaved passes as JSON (docs/training.md, --point-pooling).
+summed by cloud with index_add (its backward a gather); max+mean with autograd through the whole cloud; max on
+Fourier features of the points. Prints the median ms of 30 interleaved passes as JSON (docs/training.md,
+--point-pooling and --point-encoding).
 
-    python docs/bench/encoder_pass.py > docs/bench/encoder-pass-avx2.json
+    python docs/bench/encoder_pass.py > docs/bench/encoder-pass-fourier-avx2.json   (encoder-pass-avx2.json: before
+                                                                                  the Fourier row)
 """
 import json
 import statistics
@@ -41,7 +43,8 @@ whole.argmax_backward = False
 encoders = {"max": PointEncoder((64, 128, 256), 64),
             "max+mean drawn, gathered (kept)": PointEncoder((64, 128, 256), 64, "max+mean"),
             "max+mean drawn, index_add": IndexAdd((64, 128, 256), 64, "max+mean"),
-            "max+mean, autograd through the whole cloud": whole}
+            "max+mean, autograd through the whole cloud": whole,
+            "max, fourier features": PointEncoder((64, 128, 256), 64, encoding="fourier")}
 times = {k: [] for k in encoders}
 for r in range(32):
     for k, e in encoders.items():

@@ -68,6 +68,15 @@ def test_configs_written_before_the_prediction_and_pair_limit_fields_read_as_the
     assert (cc.prediction, cc.pair_limit) == ("velocity", "end")
 
 
+def test_point_encoding_is_checked_and_configs_written_before_it_read_as_xyz():
+    with pytest.raises(ValueError, match="point_encoding must be one of xyz, fourier"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="sine")
+    d = json.loads(make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="fourier").to_json())
+    assert PolicyConfig.from_json(json.dumps(d)).network.point_encoding == "fourier"
+    del d["network"]["point_encoding"]
+    assert PolicyConfig.from_json(json.dumps(d)).network.point_encoding == "xyz"
+
+
 def test_point_pooling_is_checked_and_configs_written_before_it_read_as_max():
     with pytest.raises(ValueError, match="point_pooling must be one of max, max\\+mean"):
         make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_pooling="mean")

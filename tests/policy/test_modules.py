@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from flowpolicy.policy.config import PRESETS, make_config
-from flowpolicy.policy.encoder import ObsEncoder, PointEncoder
+from flowpolicy.policy.encoder import FourierFeatures, ObsEncoder, PointEncoder
 from flowpolicy.policy.policy import Policy
 from flowpolicy.policy.unet import ConditionalUnet1D
 
@@ -34,9 +34,10 @@ def test_paper_unet_level_lengths_at_horizon_4():
     assert lengths == [4, 2, 1, 1, 2, 4]
 
 
-def test_point_encoder_is_invariant_to_point_order():
+@pytest.mark.parametrize("encoding", ["xyz", "fourier"])
+def test_point_encoder_is_invariant_to_point_order(encoding):
     torch.manual_seed(0)
-    enc = PointEncoder((16, 32), 8)
+    enc = PointEncoder((16, 32), 8, encoding=encoding)
     pts = torch.randn(2, 100, 3)
     perm = torch.randperm(100)
     assert torch.allclose(enc(pts), enc(pts[:, perm]), atol=1e-6)
@@ -50,16 +51,43 @@ def test_gradients_reach_every_parameter():
     assert missing == []
 
 
+def test_fourier_features_are_the_coordinates_then_sines_then_cosines_of_pi_2k_times_each():
+    xyz = torch.tensor([[0.25, -0.5, 0.125]])
+    f = FourierFeatures(octaves=2)(xyz)                                       # (1, 3 + 12)
+    angles = torch.pi * torch.tensor([0.25, 0.5, -0.5, -1.0, 0.125, 0.25])   # x at 2^0, 2^1, then y, then z
+    assert f.shape == (1, FourierFeatures(octaves=2).out_dim) == (1, 15)
+    assert torch.allclose(f, torch.cat([xyz[0], angles.sin(), angles.cos()])[None], atol=1e-6)
+    enc = PointEncoder((16, 32), 8, encoding="fourier")
+    assert enc.mlp[0].in_features == 3 + 6 * 6 and PointEncoder((16, 32), 8).mlp[0].in_features == 3
+
+
+def test_fourier_features_of_a_bf16_network_are_computed_in_fp32():
+    xyz = torch.rand(64, 3) * 0.5 + torch.tensor([-0.2, 0.6, 0.0])   # a Metaworld scene's range, metres
+    ref = FourierFeatures()(xyz)
+    low = FourierFeatures().to(torch.bfloat16)(xyz)                      # an fp32 cloud into a bf16 network
+    assert low.dtype == torch.float32 and torch.equal(low, ref)
+    got = FourierFeatures()(xyz.bfloat16())                              # a bf16 cloud: only its rounding left
+    assert got.dtype == torch.bfloat16
+    assert (got.float() - FourierFeatures()(xyz.bfloat16().float())).abs().max() <= 2 ** -8
+
+
+def test_fourier_features_add_no_weights_so_xyz_checkpoints_keep_their_keys():
+    keys = set(PointEncoder((16, 32), 8).state_dict())
+    assert set(PointEncoder((16, 32), 8, encoding="fourier").state_dict()) == keys
+    assert not any(k.startswith("embed") for k in keys)
+
+
+@pytest.mark.parametrize("encoding", ["xyz", "fourier"])
 @pytest.mark.parametrize("clouds", [3, PointEncoder.ARGMAX_CHUNK + 5])
-def test_point_encoder_training_pooling_matches_amax_in_value_and_gradient(clouds):
+def test_point_encoder_training_pooling_matches_amax_in_value_and_gradient(clouds, encoding):
     # Training runs autograd through the arg-max points only, and evaluation max-with-indices: faster
     # backwards, not a different model. Both give the output and parameter gradients of pooling the whole
     # cloud with amax (random inputs have no ties of positive activations), over more clouds than one
     # arg-max chunk too.
     torch.manual_seed(0)
-    enc = PointEncoder((16, 32), 8)
+    enc = PointEncoder((16, 32), 8, encoding=encoding)
     pts = torch.randn(clouds, 200, 3)
-    ref = enc.projection(enc.mlp(pts).amax(dim=-2))
+    ref = enc.projection(enc.mlp(enc.embed(pts)).amax(dim=-2))
     ref_grads = torch.autograd.grad(ref.square().sum(), list(enc.parameters()))
     for training in (True, False):
         enc.train(training)

@@ -144,6 +144,21 @@ def test_fp_train_point_pooling_reaches_the_checkpoint(toy, tmp_path, capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
+def test_fp_train_point_encoding_reaches_the_checkpoint(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "3",
+                           "--batch-size", "8", "--point-encoding", "fourier", "--no-progress"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.config.network.point_encoding == "fourier"
+    assert ck.policy.encoder.points.mlp[0].in_features == 39
+    with torch.inference_mode():
+        a = ck.policy.predict_action(torch.randn(2, 2, 32, 3), torch.randn(2, 2, 9))
+    assert a.shape == (2, 3, 4) and torch.isfinite(a).all()
+    with pytest.raises(SystemExit):
+        train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--point-encoding", "sine"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
 def _weights(path):
     return load_checkpoint(path).policy.state_dict()
 
