@@ -1,24 +1,25 @@
 """Can a point encoder read where the object is? For --layouts layouts of a task (the validation stream), the
 first frame's cloud from the observation pipeline and the object's xy from the simulator's state (Metaworld's
-obs[4:6]); each encoder (the policy's per-point MLP widths, pooled over the points, then a linear head) is
+obs[4:6]); each encoder (cpu-small's per-point MLP widths, pooled over the points, then a linear head) is
 trained to regress the object's xy from the cloud alone on the first layouts and scored on the rest (held-out
-RMSE in cm beside the spread of the xy itself, which predicting the mean scores). An encoder that cannot do
-this when told to cannot condition a policy on it. Prints JSON.
+RMSE in cm beside the spread of the xy itself, which predicting the mean scores). The encoder is the policy's
+PointEncoder with its projection to 64 features, trained as fp-train trains it (fp32 arg-max search). An
+encoder that cannot do this when told to cannot condition a policy on it. Prints JSON.
 
     MUJOCO_GL=egl python docs/results/diagnostics/object_readout.py --task bin-picking [--layouts 400] > r.json
 
-Encoders: "xyz-max" (DP3's: MLP on xyz, max-pooled), "xyz-max+mean", "fourier-max" (the MLP on xyz and
-sin/cos(2^k pi xyz), k < --octaves, max-pooled).
+Encoders: "xyz-max" (DP3's: MLP on xyz, max-pooled), "xyz-max+mean", "fourier-max" (fp-train --point-encoding
+fourier: the MLP on xyz and sin/cos(2^k pi xyz), k < 6, max-pooled).
 """
 import argparse
 import json
-import math
 import time
 
 import numpy as np
 import torch
 from torch import nn
 
+from flowpolicy.policy.encoder import PointEncoder
 from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 from flowpolicy.sim_worker.seeding import layout_seed
@@ -26,31 +27,9 @@ from flowpolicy.sim_worker.seeding import layout_seed
 WIDTHS = (64, 128, 256)
 
 
-class Readout(nn.Module):
-    """points (B, N, 3) -> object xy (B, 2), standardised."""
-
-    def __init__(self, encoding: str, pooling: str, octaves: int):
-        super().__init__()
-        self.encoding, self.pooling, self.octaves = encoding, pooling, octaves
-        d_in = 3 + (6 * octaves if encoding == "fourier" else 0)
-        layers: list[nn.Module] = []
-        for d in WIDTHS:
-            layers += [nn.Linear(d_in, d), nn.LayerNorm(d), nn.ReLU()]
-            d_in = d
-        self.mlp = nn.Sequential(*layers)
-        pooled = 2 * d_in if pooling == "max+mean" else d_in
-        self.head = nn.Sequential(nn.Linear(pooled, 64), nn.LayerNorm(64), nn.Linear(64, 2))
-
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        x = points
-        if self.encoding == "fourier":
-            scaled = points.unsqueeze(-1) * (math.pi * 2.0 ** torch.arange(self.octaves))   # (B, N, 3, K)
-            x = torch.cat([points, scaled.sin().flatten(-2), scaled.cos().flatten(-2)], dim=-1)
-        h = self.mlp(x)
-        pooled = h.max(dim=-2).values
-        if self.pooling == "max+mean":
-            pooled = torch.cat([pooled, h.mean(dim=-2)], dim=-1)
-        return self.head(pooled)
+def readout(encoding: str, pooling: str) -> nn.Module:
+    """points (B, N, 3) -> object xy (B, 2), standardised: the policy's point encoder, then a linear head."""
+    return nn.Sequential(PointEncoder(WIDTHS, 64, pooling, encoding), nn.Linear(64, 2))
 
 
 def first_frames(task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -67,10 +46,10 @@ def first_frames(task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(clouds).astype(np.float32), np.stack(xy).astype(np.float32)
 
 
-def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: int, octaves: int) -> dict:
+def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: int) -> dict:
     encoding, pooling = name.split("-")
     torch.manual_seed(0)
-    model = Readout(encoding, pooling, octaves)
+    model = readout(encoding, pooling)
     mean, std = xy[:n_train].mean(0), xy[:n_train].std(0)
     target = (xy - mean) / std
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -96,17 +75,16 @@ def main() -> None:
     p.add_argument("--layouts", type=int, default=400)
     p.add_argument("--heldout", type=int, default=100)
     p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--octaves", type=int, default=6)
     p.add_argument("--encoders", default="xyz-max,xyz-max+mean,fourier-max")
     args = p.parse_args()
     torch.set_num_threads(2)
     clouds, xy = first_frames(args.task, args.layouts)
     n_train = args.layouts - args.heldout
     spread = 100 * float(np.sqrt(((xy[n_train:] - xy[:n_train].mean(0)) ** 2).sum(-1).mean()))
-    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps, args.octaves)
+    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps)
                for name in args.encoders.split(",")]
     print(json.dumps({"task": args.task, "layouts": args.layouts, "heldout": args.heldout, "steps": args.steps,
-                      "octaves": args.octaves, "points": int(clouds.shape[1]),
+                      "points": int(clouds.shape[1]),
                       "predict_the_mean_rmse_cm": round(spread, 2), "encoders": results}, indent=1))
 
 
