@@ -68,22 +68,16 @@ def test_configs_written_before_the_prediction_and_pair_limit_fields_read_as_the
     assert (cc.prediction, cc.pair_limit) == ("velocity", "end")
 
 
-def test_point_encoding_is_checked_and_configs_written_before_it_read_as_xyz():
-    with pytest.raises(ValueError, match="point_encoding must be one of xyz, fourier"):
-        make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="sine")
-    d = json.loads(make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="fourier").to_json())
-    assert PolicyConfig.from_json(json.dumps(d)).network.point_encoding == "fourier"
-    del d["network"]["point_encoding"]
-    assert PolicyConfig.from_json(json.dumps(d)).network.point_encoding == "xyz"
-
-
-def test_point_pooling_is_checked_and_configs_written_before_it_read_as_max():
-    with pytest.raises(ValueError, match="point_pooling must be one of max, max\\+mean"):
-        make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_pooling="mean")
-    d = json.loads(make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_pooling="max+mean").to_json())
-    assert PolicyConfig.from_json(json.dumps(d)).network.point_pooling == "max+mean"
-    del d["network"]["point_pooling"]
-    assert PolicyConfig.from_json(json.dumps(d)).network.point_pooling == "max"
+@pytest.mark.parametrize("field, value, dp3s, bad, choices", [
+    ("point_pooling", "max+mean", "max", "mean", "max, max\\+mean"),
+    ("point_encoding", "fourier", "xyz", "sine", "xyz, fourier")])
+def test_encoder_choices_are_checked_and_configs_written_before_them_read_as_dp3s(field, value, dp3s, bad, choices):
+    with pytest.raises(ValueError, match=f"{field} must be one of {choices}"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, **{field: bad})
+    d = json.loads(make_config("tiny", n_points=1, state_dim=1, action_dim=1, **{field: value}).to_json())
+    assert getattr(PolicyConfig.from_json(json.dumps(d)).network, field) == value
+    del d["network"][field]
+    assert getattr(PolicyConfig.from_json(json.dumps(d)).network, field) == dp3s
 
 
 def test_configs_are_frozen():

@@ -17,7 +17,8 @@ def _policy(method: str, prediction: str = "velocity", pooling: str = "max", enc
 
 
 @pytest.mark.parametrize("method, prediction, pooling, encoding", [
-    ("flowpolicy", "velocity", "max", "xyz"), ("flowpolicy", "sample", "max", "xyz"), ("ddim", "velocity", "max", "xyz"),
+    ("flowpolicy", "velocity", "max", "xyz"), ("flowpolicy", "sample", "max", "xyz"),
+    ("ddim", "velocity", "max", "xyz"),
     ("flowpolicy", "velocity", "max+mean", "xyz"), ("flowpolicy", "velocity", "max", "fourier")])
 def test_onnx_equals_torch(method, prediction, pooling, encoding):
     policy = fold_policy(_policy(method, prediction, pooling, encoding))

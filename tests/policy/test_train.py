@@ -129,33 +129,22 @@ def test_fp_train_history_and_chunk_reach_the_checkpoint(toy, tmp_path, capsys):
     assert not (tmp_path / "n.pt").exists()
 
 
-def test_fp_train_point_pooling_reaches_the_checkpoint(toy, tmp_path, capsys):
+@pytest.mark.parametrize("flag, value, bad, widened", [
+    ("--point-pooling", "max+mean", "mean",
+     lambda enc: enc.projection[0].in_features == 2 * PRESETS["tiny"].point_dims[-1]),
+    ("--point-encoding", "fourier", "sine", lambda enc: enc.mlp[0].in_features == 39)])
+def test_fp_train_encoder_choices_reach_the_checkpoint(toy, tmp_path, capsys, flag, value, bad, widened):
     out = tmp_path / "m.pt"
     assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "3",
-                           "--batch-size", "8", "--point-pooling", "max+mean", "--no-progress"]) == 0
+                           "--batch-size", "8", flag, value, "--no-progress"]) == 0
     ck = load_checkpoint(out)
-    assert ck.config.network.point_pooling == "max+mean"
-    assert ck.policy.encoder.points.projection[0].in_features == 2 * PRESETS["tiny"].point_dims[-1]
+    assert getattr(ck.config.network, flag[2:].replace("-", "_")) == value
+    assert widened(ck.policy.encoder.points)
     with torch.inference_mode():
         a = ck.policy.predict_action(torch.randn(2, 2, 32, 3), torch.randn(2, 2, 9))
     assert a.shape == (2, 3, 4) and torch.isfinite(a).all()
     with pytest.raises(SystemExit):
-        train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--point-pooling", "mean"])
-    assert "invalid choice" in capsys.readouterr().err
-
-
-def test_fp_train_point_encoding_reaches_the_checkpoint(toy, tmp_path, capsys):
-    out = tmp_path / "m.pt"
-    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "3",
-                           "--batch-size", "8", "--point-encoding", "fourier", "--no-progress"]) == 0
-    ck = load_checkpoint(out)
-    assert ck.config.network.point_encoding == "fourier"
-    assert ck.policy.encoder.points.mlp[0].in_features == 39
-    with torch.inference_mode():
-        a = ck.policy.predict_action(torch.randn(2, 2, 32, 3), torch.randn(2, 2, 9))
-    assert a.shape == (2, 3, 4) and torch.isfinite(a).all()
-    with pytest.raises(SystemExit):
-        train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--point-encoding", "sine"])
+        train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), flag, bad])
     assert "invalid choice" in capsys.readouterr().err
 
 
