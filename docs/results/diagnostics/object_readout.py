@@ -19,17 +19,19 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowpolicy.policy.config import PRESETS
 from flowpolicy.policy.encoder import PointEncoder
 from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 from flowpolicy.sim_worker.seeding import layout_seed
 
-WIDTHS = (64, 128, 256)
+NET = PRESETS["cpu-small"]
 
 
 def readout(encoding: str, pooling: str) -> nn.Module:
     """points (B, N, 3) -> object xy (B, 2), standardised: the policy's point encoder, then a linear head."""
-    return nn.Sequential(PointEncoder(WIDTHS, 64, pooling, encoding), nn.Linear(64, 2))
+    return nn.Sequential(PointEncoder(NET.point_dims, NET.point_out_dim, pooling, encoding),
+                         nn.Linear(NET.point_out_dim, 2))
 
 
 def first_frames(task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -63,7 +65,7 @@ def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: 
     model.eval()
     with torch.no_grad():
         predicted = model(clouds) * std + mean
-    err = (predicted - xy).square().sum(-1)                                # (n,) squared cm / 1e4
+    err = (predicted - xy).square().sum(-1)                                # (n,) squared metres
     return {"encoder": name, "train_rmse_cm": round(100 * err[:n_train].mean().sqrt().item(), 2),
             "heldout_rmse_cm": round(100 * err[n_train:].mean().sqrt().item(), 2),
             "fit_s": round(time.perf_counter() - t0, 1)}
