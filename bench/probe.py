@@ -137,6 +137,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
            "augment_shift": tc.get("augment_shift", 0.0),
            "point_pooling": header["config"]["network"].get("point_pooling", "max"),
            "point_encoding": header["config"]["network"].get("point_encoding", "xyz"),
+           "fourier_octaves": header["config"]["network"].get("fourier_octaves", 6),
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
                           "layout_stream": "validation"},

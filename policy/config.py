@@ -86,15 +86,18 @@ class NetworkConfig:
     # so that every point, not only each channel's maximum, shapes the condition and gets gradient.
     point_pooling: str = "max"
     # What the per-point MLP sees of each point: "xyz", DP3's; "fourier", xyz beside sin/cos(2^k pi xyz) for
-    # k < FOURIER_OCTAVES (encoder.py), so that a channel can respond to one place of the scene, not only to
+    # k < fourier_octaves (encoder.py), so that a channel can respond to one place of the scene, not only to
     # an extreme of it (docs/training.md).
     point_encoding: str = "xyz"
+    # With "fourier": the octaves k < fourier_octaves of sin/cos(2^k pi xyz); 6 reaches wavelengths of 6.25 cm,
+    # about a small object's size, and fewer give smoother features (docs/training.md).
+    fourier_octaves: int = 6
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
         object.__setattr__(self, "point_dims", tuple(self.point_dims))
         object.__setattr__(self, "state_dims", tuple(self.state_dims))
-        for name in ("kernel_size", "n_groups", "time_embed_dim", "point_out_dim"):
+        for name in ("kernel_size", "n_groups", "time_embed_dim", "point_out_dim", "fourier_octaves"):
             _positive(name, getattr(self, name))
         for name in ("down_dims", "point_dims", "state_dims"):
             dims = getattr(self, name)
@@ -280,13 +283,15 @@ def make_config(
     alpha: float = ConsistencyConfig.alpha,
     point_pooling: str = NetworkConfig.point_pooling,
     point_encoding: str = NetworkConfig.point_encoding,
+    fourier_octaves: int = NetworkConfig.fourier_octaves,
 ) -> PolicyConfig:
-    """A config from a named preset (its network with `point_pooling` and `point_encoding`) and the data's
-    observation/action sizes."""
+    """A config from a named preset (its network with `point_pooling`, `point_encoding` and `fourier_octaves`)
+    and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
                                     pair_limit=pair_limit, alpha=alpha)
-    network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling, point_encoding=point_encoding)
+    network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling, point_encoding=point_encoding,
+                                  fourier_octaves=fourier_octaves)
     return PolicyConfig(spec=spec, network=network, consistency=consistency, method=method, preset=preset)

@@ -12,17 +12,15 @@ from torch import nn
 from .config import NetworkConfig
 
 
-FOURIER_OCTAVES = 6   # frequencies pi * 2^k, k < 6: wavelengths from 2 m down to 6.25 cm, a small object's size
-
-
 class FourierFeatures(nn.Module):
-    """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each.
+    """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each, k <
+    octaves (wavelengths from 2 m down to 2^(1 - octaves) m).
 
     Computed in float32 whatever the network's dtype, returned in the input's: angles reach about 100 rad
     (2^5 pi rad / m), where bfloat16's spacing is half a radian.
     """
 
-    def __init__(self, octaves: int = FOURIER_OCTAVES):
+    def __init__(self, octaves: int):
         super().__init__()
         self.octaves = octaves
         self.out_dim = 3 + 6 * octaves
@@ -38,16 +36,17 @@ class PointEncoder(nn.Module):
 
     pooling "max": DP3's, the C = point_dims[-1] channels max-pooled. "max+mean": those and the same channels
     mean-pooled, 2C features into the projection. encoding "xyz": the MLP sees the coordinates (DP3's);
-    "fourier": FourierFeatures of them.
+    "fourier": FourierFeatures of them, with `fourier_octaves` octaves.
     """
 
     ARGMAX_CHUNK = 16   # clouds per forward pass when finding the arg-max points (docs/training.md)
     MEAN_GRAD_POINTS = 64   # points per cloud whose gradient stands for the mean's in training (docs/training.md)
 
-    def __init__(self, point_dims: tuple[int, ...], out_dim: int, pooling: str = "max", encoding: str = "xyz"):
+    def __init__(self, point_dims: tuple[int, ...], out_dim: int, pooling: str = "max", encoding: str = "xyz",
+                 fourier_octaves: int = NetworkConfig.fourier_octaves):
         super().__init__()
         self.pooling = pooling
-        self.embed = FourierFeatures() if encoding == "fourier" else nn.Identity()
+        self.embed = FourierFeatures(fourier_octaves) if encoding == "fourier" else nn.Identity()
         layers: list[nn.Module] = []
         d_in = self.embed.out_dim if encoding == "fourier" else 3
         for d in point_dims:
@@ -170,7 +169,8 @@ class ObsEncoder(nn.Module):
 
     def __init__(self, net: NetworkConfig, state_dim: int):
         super().__init__()
-        self.points = PointEncoder(net.point_dims, net.point_out_dim, net.point_pooling, net.point_encoding)
+        self.points = PointEncoder(net.point_dims, net.point_out_dim, net.point_pooling, net.point_encoding,
+                                   net.fourier_octaves)
         self.state = StateEncoder(state_dim, net.state_dims)
         self.feature_dim = net.obs_feature_dim
 

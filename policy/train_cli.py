@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--point-encoding", default=NetworkConfig.point_encoding, choices=POINT_ENCODINGS,
                    help="what the per-point MLP sees: xyz (DP3's) or fourier (xyz and sin/cos of pi 2^k xyz, "
                         "k < 6, so that a channel can answer to one place in the scene; docs/training.md)")
+    p.add_argument("--fourier-octaves", type=int, default=None, metavar="K",
+                   help="with --point-encoding fourier: the octaves k < K of its sin/cos (default "
+                        f"{NetworkConfig.fourier_octaves}: wavelengths down to 6.25 cm; fewer give smoother features)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
@@ -109,6 +112,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>.state if present")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def fourier_octaves_of(args: argparse.Namespace) -> int:
+    """--fourier-octaves, or the default; ValueError where it is given without Fourier features."""
+    if args.fourier_octaves is None:
+        return NetworkConfig.fourier_octaves
+    if args.point_encoding != "fourier":
+        raise ValueError("--fourier-octaves needs --point-encoding fourier")
+    return args.fourier_octaves
 
 
 def state_xyz_of(data, path: str) -> tuple:
@@ -144,7 +156,8 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
                              delta_t=delta_t, prediction=args.prediction, num_segments=args.num_segments,
                              pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon,
                              n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps,
-                             point_pooling=args.point_pooling, point_encoding=args.point_encoding)
+                             point_pooling=args.point_pooling, point_encoding=args.point_encoding,
+                             fourier_octaves=fourier_octaves_of(args))
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps

@@ -80,6 +80,16 @@ def test_encoder_choices_are_checked_and_configs_written_before_them_read_as_dp3
     assert getattr(PolicyConfig.from_json(json.dumps(d)).network, field) == dp3s
 
 
+def test_fourier_octaves_are_checked_and_configs_written_before_them_read_as_six():
+    with pytest.raises(ValueError, match="fourier_octaves must be a positive integer"):
+        make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="fourier", fourier_octaves=0)
+    d = json.loads(make_config("tiny", n_points=1, state_dim=1, action_dim=1, point_encoding="fourier",
+                               fourier_octaves=4).to_json())
+    assert PolicyConfig.from_json(json.dumps(d)).network.fourier_octaves == 4
+    del d["network"]["fourier_octaves"]
+    assert PolicyConfig.from_json(json.dumps(d)).network.fourier_octaves == 6
+
+
 def test_configs_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         PRESETS["paper"].kernel_size = 3

@@ -59,16 +59,17 @@ def test_fourier_features_are_the_coordinates_then_sines_then_cosines_of_pi_2k_t
     assert torch.allclose(f, torch.cat([xyz[0], angles.sin(), angles.cos()])[None], atol=1e-6)
     enc = PointEncoder((16, 32), 8, encoding="fourier")
     assert enc.mlp[0].in_features == 3 + 6 * 6 and PointEncoder((16, 32), 8).mlp[0].in_features == 3
+    assert PointEncoder((16, 32), 8, encoding="fourier", fourier_octaves=2).mlp[0].in_features == 15
 
 
 def test_fourier_features_of_a_bf16_network_are_computed_in_fp32():
     xyz = torch.rand(64, 3) * 0.5 + torch.tensor([-0.2, 0.6, 0.0])   # a Metaworld scene's range, metres
-    ref = FourierFeatures()(xyz)
-    low = FourierFeatures().to(torch.bfloat16)(xyz)                      # an fp32 cloud into a bf16 network
+    ref = FourierFeatures(6)(xyz)
+    low = FourierFeatures(6).to(torch.bfloat16)(xyz)                      # an fp32 cloud into a bf16 network
     assert low.dtype == torch.float32 and torch.equal(low, ref)
-    got = FourierFeatures()(xyz.bfloat16())                              # a bf16 cloud: only its rounding left
+    got = FourierFeatures(6)(xyz.bfloat16())                              # a bf16 cloud: only its rounding left
     assert got.dtype == torch.bfloat16
-    assert (got.float() - FourierFeatures()(xyz.bfloat16().float())).abs().max() <= 2 ** -8
+    assert (got.float() - FourierFeatures(6)(xyz.bfloat16().float())).abs().max() <= 2 ** -8
 
 
 def test_fourier_features_add_no_weights_so_xyz_checkpoints_keep_their_keys():

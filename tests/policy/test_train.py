@@ -105,6 +105,22 @@ def test_fp_train_flow_options_reach_the_checkpoint(toy, tmp_path, capsys):
     with pytest.raises(SystemExit):
         train_cli.main(["--data", str(toy), "--out", str(out), "--prediction", "noise"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_fp_train_fourier_octaves_reach_the_checkpoint_and_need_fourier_features(toy, tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(toy), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--batch-size", "8", "--point-encoding", "fourier", "--fourier-octaves", "2",
+                           "--no-progress"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.config.network.fourier_octaves == 2 and ck.policy.encoder.points.mlp[0].in_features == 3 + 6 * 2
+    for flags, message in ((["--fourier-octaves", "2"], "--fourier-octaves needs --point-encoding fourier"),
+                           (["--point-encoding", "fourier", "--fourier-octaves", "0"],
+                            "fourier_octaves must be a positive integer")):
+        assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--preset", "tiny",
+                               "--steps", "2", *flags]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "n.pt").exists()
     with pytest.raises(SystemExit):
         train_cli.main(["--data", str(toy), "--out", str(out), "--pair-limit", "data"])
     assert "invalid choice" in capsys.readouterr().err

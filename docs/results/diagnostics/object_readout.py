@@ -9,7 +9,8 @@ encoder that cannot do this when told to cannot condition a policy on it. Prints
     MUJOCO_GL=egl python docs/results/diagnostics/object_readout.py --task bin-picking [--layouts 400] > r.json
 
 Encoders: "xyz-max" (DP3's: MLP on xyz, max-pooled), "xyz-max+mean", "fourier-max" (fp-train --point-encoding
-fourier: the MLP on xyz and sin/cos(2^k pi xyz), k < 6, max-pooled).
+fourier: the MLP on xyz and sin/cos(2^k pi xyz), k < 6, max-pooled), "fourierK-max" (k < K, fp-train
+--fourier-octaves K). With --layouts 110 --heldout 100 the head learns from ten scenes, as a policy from ten demos.
 """
 import argparse
 import json
@@ -30,7 +31,9 @@ NET = PRESETS["cpu-small"]
 
 def readout(encoding: str, pooling: str) -> nn.Module:
     """points (B, N, 3) -> object xy (B, 2), standardised: the policy's point encoder, then a linear head."""
-    return nn.Sequential(PointEncoder(NET.point_dims, NET.point_out_dim, pooling, encoding),
+    base = encoding.rstrip("0123456789")                                   # "fourier4" -> fourier, 4 octaves
+    octaves = int(encoding[len(base):] or NET.fourier_octaves)
+    return nn.Sequential(PointEncoder(NET.point_dims, NET.point_out_dim, pooling, base, octaves),
                          nn.Linear(NET.point_out_dim, 2))
 
 
