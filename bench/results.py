@@ -42,7 +42,8 @@ PROG = "fp-bench results"
 WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
 FLAGS = tuple(f.name for f in fields(Settings) if f.name != "demo_seed")    # the settings with a flag of their own
 HELP = {"rollout_episodes": "in-training simulator episodes per eval point (0: none)",
-        "delta_t": "FlowPolicy's consistency time gap", "eval_seeds": "e.g. 0,1,2"}
+        "delta_t": "FlowPolicy's consistency time gap", "eval_seeds": "e.g. 0,1,2",
+        "point_encoding": "what the point encoder's MLP sees: xyz or fourier (fp-train --point-encoding)"}
 
 
 def hhmm(text: str) -> tuple[int, int]:
@@ -172,7 +173,8 @@ def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str,
                          f"drop {' '.join(given)}")
     beside, against = (Path(DOCS) / decl[k] if k in decl else None for k in ("beside", "against"))
     return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
-                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside, against)
+                  Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside, against,
+                  decl.get("against_label", "the test recipe"))
 
 
 # The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
@@ -323,7 +325,7 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside, m.against)
         else:
             build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command, m.tables, m.against,
-                  data.DEV_TASKS)
+                  data.DEV_TASKS, m.against_label)
         log(f"report: {m.report}")
         return 0
     except KeyboardInterrupt:

@@ -42,6 +42,7 @@ SETTINGS = {
     "delta_t": 0.25,            # FlowPolicy's consistency time gap (DDIM ignores it)
     "precision": "fp32",        # fp-train --precision (bf16: the encoder's arg-max search in bfloat16)
     "augment_shift": 0.0,       # fp-train --augment-shift (metres; 0: off)
+    "point_encoding": "xyz",    # fp-train --point-encoding (xyz: DP3's; fourier)
 }
 
 # TASK/METHOD/sSEED, in priority order: a session that runs out of time leaves the tail pending and a later
@@ -85,6 +86,14 @@ NEXT_MORE_RECIPES = {
                  "settings": {**NEXT["settings"], "augment_shift": 0.02},
                  "runs": tuple(f"{task}/{method}/s0" for method in METHODS
                                for task in ("assembly", "hammer", "door-open", "button-press-wall", "drawer-open"))},
+    # Fourier features of the points beside the shift, by the rule of docs/RESULTS.md ("A second training seed of
+    # Fourier features on 10 demos"), after hammer and sweep: set against the shift recipe's records.
+    "fourier-shift2cm": {"folder": "dev-fourier-shift2cm", "work": "runs/results-dev-fourier-shift2cm",
+                         "report": "runs/results-dev-fourier-shift2cm/RESULTS.md", "tables": "-fourier-shift2cm",
+                         "against": "dev-shift2cm", "against_label": "the shift recipe",
+                         "settings": {**NEXT["settings"], "augment_shift": 0.02, "point_encoding": "fourier"},
+                         "runs": tuple(f"{task}/{method}/s0" for method in METHODS for task in
+                                       ("assembly", "hammer", "door-open", "button-press-wall", "drawer-open"))},
 }
 
 

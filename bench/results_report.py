@@ -250,7 +250,8 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-set-shift2cm": "The test set with the scene shift of 2 cm",
           "test-pending-shift2cm": "Pending runs of the test set with the scene shift",
           "test-against-shift2cm": "The test set with and without the scene shift",
-          "dev-against-shift2cm": "The development tasks with and without the scene shift"}
+          "dev-against-shift2cm": "The development tasks with and without the scene shift",
+          "dev-against-fourier-shift2cm": "The development tasks with and without Fourier features"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -443,12 +444,12 @@ def _rewrite(report: Path, tables: dict[str, list[str]]) -> Path:
 
 
 def build(report: Path, docs: Path, declared: list, command: str = "fp-bench results", suffix: str = "",
-          against: Path | None = None, groups: dict[str, str] | None = None) -> Path:
+          against: Path | None = None, groups: dict[str, str] | None = None, base: str = "the test recipe") -> Path:
     """Rewrites the tables of `report` from <docs>/*.json, <docs>/probes/*.json and <docs>/precision/*.json (fp-eval
     --backend summaries, TASK__BACKEND.json); `declared`: the matrix's
     (task, method, seed) runs, those without a JSON listed as pending with the `command` that runs them;
     `against`: the records of the matrix these (a later recipe's) are set against in the table dev-against<suffix>,
-    by the `groups` of their tasks (task -> difficulty group)."""
+    by the `groups` of their tasks (task -> difficulty group); `base`: what the table calls its recipe."""
     runs, experts = load_results(docs)
     tasks = list(dict.fromkeys([r[0] for r in declared] + [k[0] for k in runs]))
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
@@ -459,5 +460,5 @@ def build(report: Path, docs: Path, declared: list, command: str = "fp-bench res
     if against is not None:
         first = load_results(against)[0] if against.is_dir() else {}
         mine = {t: g for t, g in (groups or {}).items() if t in tasks}
-        tables[f"dev-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), mine, "the test recipe")
+        tables[f"dev-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), mine, base)
     return _rewrite(report, tables)

@@ -63,6 +63,9 @@ def _check(s) -> None:
         raise ValueError(f"bad settings: precision {s.precision!r} ({' or '.join(FP_TRAIN_PRECISIONS)})")
     if not s.augment_shift >= 0:
         raise ValueError(f"bad settings: augment_shift {s.augment_shift} (metres, >= 0)")
+    from flowpolicy.policy.config import POINT_ENCODINGS
+    if s.point_encoding not in POINT_ENCODINGS:
+        raise ValueError(f"bad settings: point_encoding {s.point_encoding!r} ({' or '.join(POINT_ENCODINGS)})")
 
 
 # What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.
@@ -72,7 +75,7 @@ Settings = make_dataclass("Settings", [(k, type(v)) for k, v in results_matrix.S
 
 
 # Settings a record made before the field existed was run with.
-ADDED_LATER = {"precision": "fp32", "augment_shift": 0.0}
+ADDED_LATER = {"precision": "fp32", "augment_shift": 0.0, "point_encoding": "xyz"}
 
 
 def record_settings(rec: dict) -> dict:
@@ -93,6 +96,7 @@ class Matrix:
     tables: str = ""                   # the suffix of its report tables' markers (a second test-set table)
     beside: Path | None = None         # another test table's records, set side by side with this one's by seed
     against: Path | None = None        # the records of the table a later recipe's are set against (declared beside it)
+    against_label: str = "the test recipe"   # what the report calls the recipe of `against`
 
     def dataset(self, task: str) -> Path:
         return self.work / "data" / f"{task}.zarr"
@@ -123,7 +127,8 @@ def train_argv(run: Run, s: Settings, data: Path, ckpt: Path) -> list[str]:
             "--warmup", str(s.warmup), "--no-progress", "--resume", *(rollouts if s.rollout_episodes else []),
             *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else []),
             *(["--precision", s.precision] if s.precision != "fp32" else []),
-            *(["--augment-shift", f"{s.augment_shift:g}"] if s.augment_shift else [])]
+            *(["--augment-shift", f"{s.augment_shift:g}"] if s.augment_shift else []),
+            *(["--point-encoding", s.point_encoding] if s.point_encoding != "xyz" else [])]
 
 
 def eval_argv(run: Run, s: Settings, ckpt: Path, out: Path) -> list[str]:
@@ -221,10 +226,11 @@ def differences(header: dict, train: list[str]) -> str:
     a, prov, tc = build_parser().parse_args(train), header["provenance"], header["provenance"]["train"]
     had = {"method": header.get("method"), "preset": header["config"].get("preset"), "steps": prov.get("steps"),
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed"),
-           "precision": tc.get("precision", "fp32"), "augment_shift": tc.get("augment_shift", 0.0)}
+           "precision": tc.get("precision", "fp32"), "augment_shift": tc.get("augment_shift", 0.0),
+           "point_encoding": header["config"]["network"].get("point_encoding", "xyz")}
     want = {"method": a.method, "preset": a.preset, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
             "warmup": min(a.warmup, a.steps), "seed": a.seed, "precision": a.precision,
-            "augment_shift": a.augment_shift}
+            "augment_shift": a.augment_shift, "point_encoding": a.point_encoding}
     if a.method == "flowpolicy":             # DDIM has no consistency pairs
         had.update(flow_settings(header["config"]))
         want.update({k: getattr(a, k) for k in FLOW_FIELDS})

@@ -187,7 +187,8 @@ def test_a_checkpoint_from_other_settings_is_refused_in_one_line(pipeline, tmp_p
     (tmp_path / "work" / "door-open" / "flowpolicy-s0.pt").write_bytes(src.read_bytes())
     for flags, says in ((["--lr", "3e-4"], "lr 0.001 != 0.0003"), (["--delta-t", "0.1"], "delta_t 0.25 != 0.1"),
                         (["--batch-size", "4"], "batch_size 8 != 4"), (["--precision", "bf16"], "precision fp32 != bf16"),
-                        (["--augment-shift", "0.01"], "augment_shift 0.0 != 0.01")):
+                        (["--augment-shift", "0.01"], "augment_shift 0.0 != 0.01"),
+                        (["--point-encoding", "fourier"], "point_encoding xyz != fourier")):
         assert results.main(_args(tmp_path, "--runs", RUN, *flags), commands=Fakes()) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "trained with other settings" in err[0] and says in err[0]
@@ -391,6 +392,22 @@ def test_the_declared_development_shift_recipe_differs_from_next_in_its_shift_al
     assert more["settings"] == results_matrix.TEST_MORE_RECIPES["shift2cm"]["settings"]   # the test table's recipe
     assert sorted(more["runs"]) == sorted(nxt["runs"])
     assert more["folder"] != nxt["folder"] and more["work"] != nxt["work"] and more["report"] != nxt["report"]
+
+
+def test_the_declared_development_fourier_recipe_differs_from_the_shift_recipe_in_its_encoding_alone():
+    more, shift = results_matrix.NEXT_MORE_RECIPES["fourier-shift2cm"], results_matrix.NEXT_MORE_RECIPES["shift2cm"]
+    assert more["against"] == shift["folder"] and more["settings"] == {**shift["settings"], "point_encoding": "fourier"}
+    assert sorted(more["runs"]) == sorted(shift["runs"]) and more["runs"][:5] == tuple(
+        r for r in shift["runs"] if "/flowpolicy/" in r)                   # FlowPolicy first, as the rule reads it
+    assert {more["folder"], more["work"], more["report"]}.isdisjoint({shift["folder"], shift["work"], shift["report"]})
+    m = results.matrix(results.build_parser().parse_args(["--next", "--recipe", "fourier-shift2cm"]))
+    assert (m.settings.point_encoding, m.against_label) == ("fourier", "the shift recipe")
+    run, data, ckpt = m.runs[0], m.dataset("assembly"), m.ckpt(m.runs[0])
+    argv = results_stages.train_argv(run, m.settings, data, ckpt)
+    assert argv[argv.index("--point-encoding") + 1] == "fourier" and "--augment-shift" in argv
+    assert "--point-encoding" not in results_stages.train_argv(run, Settings(**results_matrix.SETTINGS), data, ckpt)
+    with pytest.raises(ValueError, match="bad settings: point_encoding 'sine'"):
+        Settings(**{**results_matrix.SETTINGS, "point_encoding": "sine"})
 
 
 def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
