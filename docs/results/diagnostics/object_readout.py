@@ -85,6 +85,9 @@ def main() -> None:
     torch.set_num_threads(2)
     clouds, xy = first_frames(args.task, args.layouts)
     n_train = args.layouts - args.heldout
+    if not (xy[:n_train].std(0) > 0).all():
+        raise SystemExit(f"object_readout: {args.task}'s object x-y (obs[4:6]) does not vary over these layouts; "
+                         "nothing to read out")
     spread = 100 * float(np.sqrt(((xy[n_train:] - xy[:n_train].mean(0)) ** 2).sum(-1).mean()))
     results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps)
                for name in args.encoders.split(",")]
