@@ -51,9 +51,9 @@ def first_frames(task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(clouds).astype(np.float32), np.stack(xy).astype(np.float32)
 
 
-def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: int) -> dict:
+def fit(name: str, clouds: torch.Tensor, xy: torch.Tensor, n_train: int, steps: int, seed: int = 0) -> dict:
     encoding, pooling = name.split("-")
-    torch.manual_seed(0)
+    torch.manual_seed(seed)                                                # weights and batches
     model = readout(encoding, pooling)
     mean, std = xy[:n_train].mean(0), xy[:n_train].std(0)
     target = (xy - mean) / std
@@ -81,6 +81,7 @@ def main() -> None:
     p.add_argument("--heldout", type=int, default=100)
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--encoders", default="xyz-max,xyz-max+mean,fourier-max")
+    p.add_argument("--seed", type=int, default=0, help="the fits' torch seed (the layouts stay the same)")
     args = p.parse_args()
     torch.set_num_threads(2)
     clouds, xy = first_frames(args.task, args.layouts)
@@ -89,9 +90,10 @@ def main() -> None:
         raise SystemExit(f"object_readout: {args.task}'s object x-y (obs[4:6]) does not vary over these layouts; "
                          "nothing to read out")
     spread = 100 * float(np.sqrt(((xy[n_train:] - xy[:n_train].mean(0)) ** 2).sum(-1).mean()))
-    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps)
+    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps, args.seed)
                for name in args.encoders.split(",")]
     print(json.dumps({"task": args.task, "layouts": args.layouts, "heldout": args.heldout, "steps": args.steps,
+                      "seed": args.seed,
                       "points": int(clouds.shape[1]),
                       "predict_the_mean_rmse_cm": round(spread, 2), "encoders": results}, indent=1))
 
