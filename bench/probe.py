@@ -112,6 +112,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
     """Trains and scores one probe -> (its record, <docs>/<task>__<method>__s<seed>__<name>.json, where it is),
     on the dataset of `probe_data` (`demos`: training demos, default the matrix's); `action_steps`: fp-eval
     --action-steps, the record then <name>-act<N>."""
+    from flowpolicy.policy.config import NetworkConfig
     ckpt = work / name / run.task / f"{run.method}-s{run.seed}.pt"
     s, data = probe_data(run.task, s, data_work, extra, demos)
     act = "" if action_steps is None else f"-act{action_steps}"
@@ -137,7 +138,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
            "augment_shift": tc.get("augment_shift", 0.0),
            "point_pooling": header["config"]["network"].get("point_pooling", "max"),
            "point_encoding": header["config"]["network"].get("point_encoding", "xyz"),
-           "fourier_octaves": header["config"]["network"].get("fourier_octaves", 6),
+           "fourier_octaves": header["config"]["network"].get("fourier_octaves", NetworkConfig.fourier_octaves),
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),
                           "layout_stream": "validation"},

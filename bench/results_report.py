@@ -142,8 +142,9 @@ def probe_spec(p: dict) -> dict:
 
 def probe_table(probes: list[dict]) -> list[str]:
     """The recorded probes, by task; a FlowPolicy probe's delta_t cell names its other non-default settings."""
-    from flowpolicy.policy.config import ConsistencyConfig as ref, PolicySpec
+    from flowpolicy.policy.config import ConsistencyConfig as ref, NetworkConfig, PolicySpec
     from flowpolicy.sim_worker.tasks import keeps_table
+    octaves = NetworkConfig.fourier_octaves      # a record from before the field has the default
     out = ["| task | method | probe | table in cloud | demos / points / history / horizon / executed | train seed | steps | "
            "batch | lr | delta_t | validation success % (per env seed) | held-out action MSE (last) | training time |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -168,7 +169,7 @@ def probe_table(probes: list[dict]) -> list[str]:
                    f"{f', shift {100 * shift:g} cm' if (shift := p.get('augment_shift', 0.0)) else ''}"
                    f"{f', {pool}-pooled' if (pool := p.get('point_pooling', 'max')) != 'max' else ''}"
                    f"{f', {enc} features' if (enc := p.get('point_encoding', 'xyz')) != 'xyz' else ''}"
-                   f"{f' ({k} octaves)' if enc == 'fourier' and (k := p.get('fourier_octaves', 6)) != 6 else ''} |")
+                   f"{f' ({k} octaves)' if enc == 'fourier' and (k := p.get('fourier_octaves', octaves)) != octaves else ''} |")
     return out
 
 
