@@ -36,9 +36,10 @@ def layout_figures(policy, points: np.ndarray, agent_pos: np.ndarray, obj: np.nd
     clouds = torch.from_numpy(np.stack([points, without_object(points, near)]))            # (2, N, 3)
     pos = torch.from_numpy(agent_pos)[None, None].expand(1, to, -1)
     with torch.inference_mode():
+        seen = policy.point_normalizer.normalize(clouds)     # the encoder's input, as in Policy.encode
         # the training's own arg-max search: before the last ReLU, so a channel clipped to 0 still names one point
-        arg = enc._arg_max_points(clouds[:1])[0].numpy()                                     # (C,)
-        feats = enc(clouds)                                                                  # (2, F)
+        arg = enc._arg_max_points(seen[:1])[0].numpy()                                       # (C,)
+        feats = enc(seen)                                                                    # (2, F)
         acts = [policy.predict_action(c[None, None].expand(1, to, -1, -1), pos,
                                       generator=torch.Generator().manual_seed(0)) for c in clouds]
     return {"object_points": int(near.sum()), "channels_won": round(float(near[arg].mean()), 4),

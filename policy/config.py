@@ -89,7 +89,8 @@ class NetworkConfig:
     # k < fourier_octaves (encoder.py), so that a channel can respond to one place of the scene, not only to
     # an extreme of it (docs/training.md).
     point_encoding: str = "xyz"
-    # With "fourier": the octaves k < fourier_octaves of sin/cos(2^k pi xyz); 6 reaches wavelengths of 6.25 cm,
+    # With "fourier": the octaves k < fourier_octaves of sin/cos(2^k pi xyz) of the normalized points (each axis
+    # [-1, 1] over the data's range); on Metaworld's clouds 6 reach wavelengths of 3.0 / 2.2 / 1.9 cm in x / y / z,
     # about a small object's size, and fewer give smoother features (docs/training.md).
     fourier_octaves: int = 6
 

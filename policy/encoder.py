@@ -14,7 +14,8 @@ from .config import NetworkConfig
 
 class FourierFeatures(nn.Module):
     """xyz (..., 3) -> (..., 3 + 6 * octaves): the coordinates, then sin and cos of pi * 2^k times each, k <
-    octaves (wavelengths from 2 m down to 2^(2 - octaves) m).
+    octaves (wavelengths from 2 down to 2^(2 - octaves) in the input's units; in the policy those are the point
+    normalizer's, each axis mapped to [-1, 1] over the data's range).
 
     Computed in float32 whatever the network's dtype, returned in the input's: angles reach about 100 rad
     (2^5 pi rad / m), where bfloat16's spacing is half a radian.

@@ -103,8 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the per-point MLP sees: xyz (DP3's) or fourier (xyz and sin/cos of pi 2^k xyz, "
                         "k < 6, so that a channel can answer to one place in the scene; docs/training.md)")
     p.add_argument("--fourier-octaves", type=int, default=None, metavar="K",
-                   help="with --point-encoding fourier: the octaves k < K of its sin/cos (default "
-                        f"{NetworkConfig.fourier_octaves}: wavelengths down to 6.25 cm; fewer give smoother features)")
+                   help="with --point-encoding fourier: the octaves k < K of its sin/cos of the normalized "
+                        f"points (default {NetworkConfig.fourier_octaves}: wavelengths down to 1/32 of the data's "
+                        "range on each axis, 2-3 cm on Metaworld's clouds; fewer give smoother features)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "

@@ -27,7 +27,8 @@ clouds = clouds_all[pick][:, :512, :3].float().contiguous()                   # 
 offset = 512 * torch.arange(128).unsqueeze(1)
 out = {}
 for name, path in CHECKPOINTS.items():
-    enc = load_checkpoint(path).policy.encoder.points
+    policy = load_checkpoint(path).policy
+    enc, seen = policy.encoder.points, policy.point_normalizer.normalize(clouds)     # as Policy.encode feeds it
     enc.train()
     enc.requires_grad_(True)
     enc.argmax_search = "bf16-rounded"
@@ -35,10 +36,10 @@ for name, path in CHECKPOINTS.items():
     for _ in range(12):
         t0 = time.perf_counter()
         with torch.no_grad():
-            arg = torch.cat([enc._search(c, False)[0] for c in clouds.split(enc.ARGMAX_CHUNK)])   # (128, C)
+            arg = torch.cat([enc._search(c, False)[0] for c in seen.split(enc.ARGMAX_CHUNK)])     # (128, C)
             rows, where = torch.unique(arg + offset, return_inverse=True)
         t1 = time.perf_counter()
-        h = enc.mlp(enc.embed(clouds.reshape(-1, 3)[rows]))
+        h = enc.mlp(enc.embed(seen.reshape(-1, 3)[rows]))
         loss = enc.projection(h.gather(0, where)).sum()
         t2 = time.perf_counter()
         loss.backward()

@@ -2,10 +2,12 @@
 on a tiny checkpoint (random weights) and a real Metaworld layout."""
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
 import pytest
+import torch
 
 from flowpolicy.bench import cli, pooled
 from flowpolicy.policy.checkpoint import load_checkpoint
@@ -30,6 +32,24 @@ def test_a_point_far_out_wins_channels_and_moves_the_action(tiny_checkpoint):
     assert far["object_points"] == 1 and far["channels_won"] > 0 and far["action_change"] > 0
     inside = pooled.layout_figures(policy, cloud, state, np.array([9.0, 9, 9], np.float32), radius_m=0.01)
     assert inside == {"object_points": 0, "channels_won": 0.0, "action_change": 0.0, "feature_change": 0.0}
+
+
+def test_the_encoder_sees_the_normalized_cloud_so_the_units_do_not_matter():
+    # The same weights with the point normalizer fitted on the same scenes in centimetres from another origin:
+    # every figure the same.
+    metres = make_tiny_policy()
+    rng = np.random.default_rng(0)
+    scenes = torch.from_numpy(rng.uniform(0.2, 0.6, (256, 3)).astype(np.float32))
+    metres.point_normalizer.fit(scenes)
+    centimetres = copy.deepcopy(metres)
+    centimetres.point_normalizer.fit(100 * scenes + 37)
+    cloud = rng.uniform(0.2, 0.6, (64, 3)).astype(np.float32)
+    state = np.zeros(9, np.float32)
+    a = pooled.layout_figures(metres, cloud, state, cloud[0], radius_m=0.05)
+    b = pooled.layout_figures(centimetres, 100 * cloud + 37, state, 100 * cloud[0] + 37, radius_m=5.0)
+    assert a["object_points"] == b["object_points"] > 0 and a["channels_won"] == b["channels_won"]
+    assert a["feature_change"] == pytest.approx(b["feature_change"], abs=1e-4)
+    assert a["action_change"] == pytest.approx(b["action_change"], abs=1e-4)
 
 
 def test_with_mean_pooling_an_object_that_wins_no_channel_still_moves_the_action():

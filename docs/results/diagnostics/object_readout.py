@@ -3,8 +3,11 @@ first frame's cloud from the observation pipeline and the object's xy from the s
 obs[4:6]); each encoder (cpu-small's per-point MLP widths, pooled over the points, then a linear head) is
 trained to regress the object's xy from the cloud alone on the first layouts and scored on the rest (held-out
 RMSE in cm beside the spread of the xy itself, which predicting the mean scores). The encoder is the policy's
-PointEncoder with its projection to 64 features, trained as fp-train trains it (fp32 arg-max search). An
-encoder that cannot do this when told to cannot condition a policy on it. Prints JSON.
+PointEncoder with its projection to 64 features, trained as fp-train trains it (fp32 arg-max search), on the
+clouds as the policy's encoder sees them with --frame normalized (each axis mapped to [-1, 1] over the training
+clouds' range, as Policy.encode's point normalizer does; the default), so that an octave count means what
+fp-train's does, or in metres with --frame metres. An encoder that cannot do this when told to cannot condition
+a policy on it. Prints JSON.
 
     MUJOCO_GL=egl python docs/results/diagnostics/object_readout.py --task bin-picking [--layouts 400] > r.json
 
@@ -22,6 +25,7 @@ from torch import nn
 
 from flowpolicy.policy.config import PRESETS
 from flowpolicy.policy.encoder import PointEncoder
+from flowpolicy.policy.normalizer import RangeNormalizer
 from flowpolicy.sim_worker.envs import make_env
 from flowpolicy.sim_worker.observation import ObsConfig, ObservationPipeline
 from flowpolicy.sim_worker.seeding import layout_seed
@@ -82,6 +86,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--encoders", default="xyz-max,xyz-max+mean,fourier-max")
     p.add_argument("--seed", type=int, default=0, help="the fits' torch seed (the layouts stay the same)")
+    p.add_argument("--frame", choices=("normalized", "metres"), default="normalized",
+                   help="the encoders' input: the policy's normalized coordinates (default) or metres")
     args = p.parse_args()
     torch.set_num_threads(2)
     clouds, xy = first_frames(args.task, args.layouts)
@@ -90,10 +96,13 @@ def main() -> None:
         raise SystemExit(f"object_readout: {args.task}'s object x-y (obs[4:6]) does not vary over these layouts; "
                          "nothing to read out")
     spread = 100 * float(np.sqrt(((xy[n_train:] - xy[:n_train].mean(0)) ** 2).sum(-1).mean()))
-    results = [fit(name, torch.from_numpy(clouds), torch.from_numpy(xy), n_train, args.steps, args.seed)
+    seen = torch.from_numpy(clouds)
+    if args.frame == "normalized":
+        seen = RangeNormalizer(3).fit(seen[:n_train]).normalize(seen)
+    results = [fit(name, seen, torch.from_numpy(xy), n_train, args.steps, args.seed)
                for name in args.encoders.split(",")]
     print(json.dumps({"task": args.task, "layouts": args.layouts, "heldout": args.heldout, "steps": args.steps,
-                      "seed": args.seed,
+                      "seed": args.seed, "frame": args.frame,
                       "points": int(clouds.shape[1]),
                       "predict_the_mean_rmse_cm": round(spread, 2), "encoders": results}, indent=1))
 
