@@ -36,7 +36,7 @@ def layout_figures(policy, points: np.ndarray, agent_pos: np.ndarray, obj: np.nd
     clouds = torch.from_numpy(np.stack([points, without_object(points, near)]))            # (2, N, 3)
     pos = torch.from_numpy(agent_pos)[None, None].expand(1, to, -1)
     with torch.inference_mode():
-        seen = policy.point_normalizer.normalize(clouds)     # the encoder's input, as in Policy.encode
+        seen = policy.encoder_points(clouds, torch.from_numpy(agent_pos))        # the encoder's input (2, N, 3)
         # the training's own arg-max search: before the last ReLU, so a channel clipped to 0 still names one point
         arg = enc._arg_max_points(seen[:1])[0].numpy()                                       # (C,)
         feats = enc(seen)                                                                    # (2, F)

@@ -169,7 +169,8 @@ def probe_table(probes: list[dict]) -> list[str]:
                    f"{f', shift {100 * shift:g} cm' if (shift := p.get('augment_shift', 0.0)) else ''}"
                    f"{f', {pool}-pooled' if (pool := p.get('point_pooling', 'max')) != 'max' else ''}"
                    f"{f', {enc} features' if (enc := p.get('point_encoding', 'xyz')) != 'xyz' else ''}"
-                   f"{f' ({k} octaves)' if enc == 'fourier' and (k := p.get('fourier_octaves', octaves)) != octaves else ''} |")
+                   f"{f' ({k} octaves)' if enc == 'fourier' and (k := p.get('fourier_octaves', octaves)) != octaves else ''}"
+                   f"{', hand frame' if p.get('point_frame', 'world') == 'hand' else ''} |")
     return out
 
 

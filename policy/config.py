@@ -69,6 +69,7 @@ class PolicySpec:
 
 POINT_POOLINGS = ("max", "max+mean")
 POINT_ENCODINGS = ("xyz", "fourier")
+POINT_FRAMES = ("world", "hand")   # fp-train --point-frame: NetworkConfig.hand_xyz empty, or the hand's dims
 
 
 @dataclass(frozen=True)
@@ -93,9 +94,14 @@ class NetworkConfig:
     # [-1, 1] over the data's range); on Metaworld's clouds 6 reach wavelengths of 3.0 / 2.2 / 1.9 cm in x / y / z,
     # about a small object's size, and fewer give smoother features (docs/training.md).
     fourier_octaves: int = 6
+    # Empty: the points in the world frame (DP3's). Three agent_pos dims holding the hand's world x, y, z: each
+    # point taken relative to the hand before the normalizer, so that the encoder sees where things are from the
+    # hand, which the demos show at every step of an approach, not only at ten object places (docs/training.md).
+    hand_xyz: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
+        object.__setattr__(self, "hand_xyz", tuple(self.hand_xyz))
         object.__setattr__(self, "point_dims", tuple(self.point_dims))
         object.__setattr__(self, "state_dims", tuple(self.state_dims))
         for name in ("kernel_size", "n_groups", "time_embed_dim", "point_out_dim", "fourier_octaves"):
@@ -111,6 +117,10 @@ class NetworkConfig:
         if self.point_encoding not in POINT_ENCODINGS:
             raise ValueError(f"point_encoding must be one of {', '.join(POINT_ENCODINGS)}, "
                              f"got {self.point_encoding!r}")
+        if self.hand_xyz and (len(self.hand_xyz) != 3 or len(set(self.hand_xyz)) != 3
+                              or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                                         for i in self.hand_xyz)):
+            raise ValueError(f"hand_xyz must be empty or 3 distinct state dims, got {list(self.hand_xyz)}")
         if self.kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
         bad = [d for d in self.down_dims if d % self.n_groups]
@@ -192,6 +202,9 @@ class PolicyConfig:
             nearest = stride * max(1, round(self.spec.horizon / stride))
             raise ValueError(f"horizon {self.spec.horizon} must be a multiple of {stride} for this network's "
                              f"{len(self.network.down_dims)} U-Net levels (e.g. {nearest})")
+        if any(i >= self.spec.state_dim for i in self.network.hand_xyz):
+            raise ValueError(f"hand_xyz {list(self.network.hand_xyz)} names a dim beyond the state's "
+                             f"{self.spec.state_dim}")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -285,14 +298,15 @@ def make_config(
     point_pooling: str = NetworkConfig.point_pooling,
     point_encoding: str = NetworkConfig.point_encoding,
     fourier_octaves: int = NetworkConfig.fourier_octaves,
+    hand_xyz: tuple[int, ...] = NetworkConfig.hand_xyz,
 ) -> PolicyConfig:
-    """A config from a named preset (its network with `point_pooling`, `point_encoding` and `fourier_octaves`)
-    and the data's observation/action sizes."""
+    """A config from a named preset (its network with `point_pooling`, `point_encoding`, `fourier_octaves` and
+    `hand_xyz`) and the data's observation/action sizes."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     spec = PolicySpec(n_points, state_dim, action_dim, horizon, n_obs_steps, n_action_steps)
     consistency = ConsistencyConfig(target=target, delta_t=delta_t, prediction=prediction, num_segments=num_segments,
                                     pair_limit=pair_limit, alpha=alpha)
     network = dataclasses.replace(PRESETS[preset], point_pooling=point_pooling, point_encoding=point_encoding,
-                                  fourier_octaves=fourier_octaves)
+                                  fourier_octaves=fourier_octaves, hand_xyz=hand_xyz)
     return PolicyConfig(spec=spec, network=network, consistency=consistency, method=method, preset=preset)

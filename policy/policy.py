@@ -40,14 +40,32 @@ class Policy(nn.Module):
         return self.config.method
 
     def fit_normalizers(self, points: torch.Tensor, agent_pos: torch.Tensor, action: torch.Tensor) -> None:
-        """points (..., 3), agent_pos (..., Ds), action (..., Da): statistics over all frames."""
+        """Statistics over all frames: points (..., 3) and agent_pos (..., Ds), or with a hand frame each frame's
+        cloud points (T, N, 3) beside its agent_pos (T, Ds); action (..., Da)."""
+        if self.config.network.hand_xyz:
+            if points.dim() != 3 or agent_pos.shape[:1] != points.shape[:1]:
+                raise ValueError(f"a hand frame's normalizer needs each frame's cloud (T, N, 3) beside its state "
+                                 f"(T, Ds), got {tuple(points.shape)} and {tuple(agent_pos.shape)}")
+            points = self.in_frame(points[..., :3], agent_pos)
         self.point_normalizer.fit(points[..., :3])
         self.state_normalizer.fit(agent_pos)
         self.action_normalizer.fit(action)
 
+    def in_frame(self, points: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
+        """World-frame points (..., N, 3) with their frame's agent_pos (..., Ds) -> the points in the encoder's
+        frame, before the normalizer: relative to the hand where the network has hand_xyz, else as given."""
+        hand = self.config.network.hand_xyz
+        if not hand:
+            return points
+        return points - agent_pos[..., list(hand)].unsqueeze(-2).to(points.dtype)
+
+    def encoder_points(self, points: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
+        """Raw points (..., N, 3) and agent_pos (..., Ds) -> what the point encoder sees (..., N, 3)."""
+        return self.point_normalizer.normalize(self.in_frame(points[..., :3], agent_pos))
+
     def encode(self, points: torch.Tensor, agent_pos: torch.Tensor) -> torch.Tensor:
         """Raw observations (B, To, N, 3), (B, To, Ds) -> global condition (B, To * F)."""
-        return self.encoder(self.point_normalizer.normalize(points[..., :3]), self.state_normalizer.normalize(agent_pos))
+        return self.encoder(self.encoder_points(points, agent_pos), self.state_normalizer.normalize(agent_pos))
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """Flow velocity at x (B, T, Da), flow time t (B,) in [0, 1].

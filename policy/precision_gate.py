@@ -71,12 +71,15 @@ def _range(normalizer) -> tuple[np.ndarray, np.ndarray]:
 
 
 def synthetic_observations(policy: Policy, n: int = N_OBSERVATIONS, seed: int = 0) -> Observations:
-    """n observations drawn uniformly within the normalizers' training ranges (points and states)."""
+    """n observations drawn uniformly within the normalizers' training ranges (points and states; with a hand
+    frame the points' range is the hand-relative one, so they are placed around the drawn hand)."""
     s = policy.spec
     rng = np.random.default_rng(seed)
     (plo, phi), (slo, shi) = _range(policy.point_normalizer), _range(policy.state_normalizer)
     points = rng.uniform(plo, phi, (n, s.n_obs_steps, s.n_points, 3)).astype(np.float32)
     agent_pos = rng.uniform(slo, shi, (n, s.n_obs_steps, s.state_dim)).astype(np.float32)
+    if hand := policy.config.network.hand_xyz:
+        points += agent_pos[..., None, list(hand)]
     return Observations(points, agent_pos, _noise(policy, n, rng), "synthetic")
 
 

@@ -12,8 +12,8 @@ from flowpolicy.user_errors import INTERRUPTED, fail
 
 from .allocator import retain_freed_memory
 from .augment import check_state_xyz
-from .config import (DEFAULT_PRESET, PAIR_LIMITS, POINT_ENCODINGS, POINT_POOLINGS, PREDICTIONS, PRESETS, RECIPES,
-                     TARGETS, ConsistencyConfig, NetworkConfig, PolicySpec, make_config)
+from .config import (DEFAULT_PRESET, PAIR_LIMITS, POINT_ENCODINGS, POINT_FRAMES, POINT_POOLINGS, PREDICTIONS, PRESETS,
+                     RECIPES, TARGETS, ConsistencyConfig, NetworkConfig, PolicySpec, make_config)
 from .cpu_units import bf16_emulated
 from .dataset import DatasetError, read_dataset
 from .windows import window_indices
@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --point-encoding fourier: the octaves k < K of its sin/cos of the normalized "
                         f"points (default {NetworkConfig.fourier_octaves}: wavelengths down to 1/32 of the data's "
                         "range on each axis, 2-3 cm on Metaworld's clouds; fewer give smoother features)")
+    p.add_argument("--point-frame", choices=POINT_FRAMES, default="world",
+                   help="where the point encoder sees the cloud from: world (DP3's) or hand (each point relative "
+                        "to the hand, the first of the dataset's state_xyz, which fp-collect writes for Metaworld; "
+                        "docs/training.md)")
     p.add_argument("--augment-shift", type=float, default=0.0, metavar="METRES",
                    help="move each training window's cloud and state positions by one random horizontal offset "
                         "of up to this many metres (default 0: off; needs the dataset's state_xyz, which "
@@ -124,13 +128,20 @@ def fourier_octaves_of(args: argparse.Namespace) -> int:
     return args.fourier_octaves
 
 
-def state_xyz_of(data, path: str) -> tuple:
+def state_xyz_of(data, path: str, flag: str = "--augment-shift") -> tuple:
     """The dataset's state_xyz attribute (state dims holding world-frame x, y, z), ValueError if it has none."""
     if not data.attrs.get("state_xyz"):
-        raise ValueError(f"{path}: --augment-shift needs to know which state dims are world-frame positions, and "
+        raise ValueError(f"{path}: {flag} needs to know which state dims are world-frame positions, and "
                          f"this dataset's attrs have no state_xyz (fp-collect writes it for Metaworld tasks: "
                          f"collect the demos again)")
     return check_state_xyz(data.attrs["state_xyz"], data.data["state"].shape[1])
+
+
+def hand_xyz_of(args: argparse.Namespace, data) -> tuple[int, ...]:
+    """--point-frame hand: the hand's state dims, the first entry of the dataset's state_xyz; () for world."""
+    if args.point_frame == "world":
+        return ()
+    return state_xyz_of(data, args.data, "--point-frame hand")[0]
 
 
 def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | None = None,
@@ -158,7 +169,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
                              pair_limit=args.pair_limit, alpha=args.alpha, horizon=args.horizon,
                              n_obs_steps=args.n_obs_steps, n_action_steps=args.n_action_steps,
                              point_pooling=args.point_pooling, point_encoding=args.point_encoding,
-                             fourier_octaves=fourier_octaves_of(args))
+                             fourier_octaves=fourier_octaves_of(args), hand_xyz=hand_xyz_of(args, data))
         given = args.steps is not None or args.epochs is not None
         epochs = args.epochs if given else recipe.epochs
         steps = args.steps if given else recipe.steps

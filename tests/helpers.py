@@ -18,7 +18,7 @@ def make_tiny_policy(seed: int = 0, method: str = "flowpolicy", **spec) -> Polic
     torch.manual_seed(seed)
     policy = Policy(make_config("tiny", method=method, **kw))
     g = torch.Generator().manual_seed(seed)
-    policy.fit_normalizers(torch.rand(256, 3, generator=g) * 2 - 1, torch.rand(256, kw["state_dim"], generator=g),
+    policy.fit_normalizers(torch.rand(256, 1, 3, generator=g) * 2 - 1, torch.rand(256, kw["state_dim"], generator=g),
                            torch.rand(256, kw["action_dim"], generator=g) * 2 - 1)
     return policy.eval()
 

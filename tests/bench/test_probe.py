@@ -148,6 +148,9 @@ def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     assert probe_table([{**rec, "point_encoding": "fourier"}])[-1].endswith(" min, fourier features |")
     assert probe_table([{**rec, "point_encoding": "fourier", "fourier_octaves": 4}])[-1].endswith(
         " min, fourier features (4 octaves) |")
+    assert "frame" not in probe_table([rec])[-1]
+    assert probe_table([{**rec, "point_encoding": "fourier", "point_frame": "hand"}])[-1].endswith(
+        " min, fourier features, hand frame |")
     assert "| 0.05, alpha 0.01 |" in probe_table([{**rec, "alpha": 0.01, "prediction": "velocity", "num_segments": 2,
                                                    "pair_limit": "end"}])[-1]
 

@@ -90,6 +90,18 @@ def test_fourier_octaves_are_checked_and_configs_written_before_them_read_as_six
     assert PolicyConfig.from_json(json.dumps(d)).network.fourier_octaves == 6
 
 
+@pytest.mark.parametrize("bad, message", [((0, 1), "3 distinct state dims"), ((0, 0, 1), "3 distinct state dims"),
+                                          ((0, 1, -2), "3 distinct state dims"),
+                                          ((7, 8, 9), "beyond the state's 9")])
+def test_the_hand_frame_names_three_distinct_state_dims_and_configs_before_it_read_as_world(bad, message):
+    with pytest.raises(ValueError, match=message):
+        make_config("tiny", n_points=1, state_dim=9, action_dim=1, hand_xyz=bad)
+    d = json.loads(make_config("tiny", n_points=1, state_dim=9, action_dim=1, hand_xyz=(0, 1, 2)).to_json())
+    assert PolicyConfig.from_json(json.dumps(d)).network.hand_xyz == (0, 1, 2)
+    del d["network"]["hand_xyz"]
+    assert PolicyConfig.from_json(json.dumps(d)).network.hand_xyz == ()
+
+
 def test_configs_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         PRESETS["paper"].kernel_size = 3

@@ -217,3 +217,39 @@ def test_mean_pooling_lets_a_point_that_wins_no_channel_move_the_features():
             assert quiet not in set(enc._arg_max_points(moved)[0].tolist())
             change = (enc(pts) - enc(moved)).abs().max().item()
         assert (change > 1e-6) == moves, (pooling, change)
+
+
+def _hand_policy(hand_xyz: tuple) -> Policy:
+    torch.manual_seed(0)
+    policy = Policy(make_config("tiny", n_points=32, state_dim=9, action_dim=4, point_encoding="fourier",
+                                hand_xyz=hand_xyz))
+    g = torch.Generator().manual_seed(0)
+    clouds, state = torch.rand(50, 32, 3, generator=g), torch.rand(50, 9, generator=g)
+    policy.fit_normalizers(clouds, state, torch.rand(50, 4, generator=g))
+    return policy.eval()
+
+
+def test_in_the_hand_frame_the_point_features_move_with_the_hand_not_with_the_scene():
+    g = torch.Generator().manual_seed(1)
+    points, state = torch.rand(3, 2, 32, 3, generator=g), torch.rand(3, 2, 9, generator=g)
+    moved_points, moved_state = points + torch.tensor([0.05, -0.03, 0.0]), state.clone()
+    moved_state[..., 3:6] += torch.tensor([0.05, -0.03, 0.0])       # the scene and the hand (dims 3-5) move as one
+    hand, world = _hand_policy((3, 4, 5)), _hand_policy(())
+    with torch.inference_mode():
+        for policy, same in ((hand, True), (world, False)):
+            a, b = (policy.encoder.points(policy.encoder_points(p, s).flatten(0, 1))
+                    for p, s in ((points, state), (moved_points, moved_state)))
+            assert torch.allclose(a, b, atol=1e-5) == same
+    seen = hand.encoder_points(points, state)
+    assert torch.allclose(hand.point_normalizer.unnormalize(seen), points - state[..., None, 3:6], atol=1e-5)
+
+
+def test_a_hand_frame_fits_its_point_normalizer_on_hand_relative_points_of_each_frame():
+    policy = _hand_policy((3, 4, 5))
+    g = torch.Generator().manual_seed(0)
+    clouds, state = torch.rand(50, 32, 3, generator=g), torch.rand(50, 9, generator=g)
+    relative = clouds - state[:, None, 3:6]
+    assert torch.allclose(policy.point_normalizer.data_min, relative.flatten(0, 1).amin(0))
+    assert torch.allclose(policy.point_normalizer.data_max, relative.flatten(0, 1).amax(0))
+    with pytest.raises(ValueError, match=r"each frame's cloud \(T, N, 3\) beside its state"):
+        policy.fit_normalizers(clouds.flatten(0, 1), torch.rand(1600, 9), torch.rand(1600, 4))

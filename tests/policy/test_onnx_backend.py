@@ -10,18 +10,21 @@ from flowpolicy.policy.onnx_backend import OnnxExportError, OnnxPolicy, _example
 from flowpolicy.policy.policy import Policy
 
 
-def _policy(method: str, prediction: str = "velocity", pooling: str = "max", encoding: str = "xyz") -> Policy:
+def _policy(method: str, prediction: str = "velocity", pooling: str = "max", encoding: str = "xyz",
+            hand_xyz: tuple = ()) -> Policy:
     torch.manual_seed(0)
     return Policy(make_config("tiny", n_points=64, state_dim=5, action_dim=3, method=method,
-                              prediction=prediction, point_pooling=pooling, point_encoding=encoding)).eval()
+                              prediction=prediction, point_pooling=pooling, point_encoding=encoding,
+                              hand_xyz=hand_xyz)).eval()
 
 
-@pytest.mark.parametrize("method, prediction, pooling, encoding", [
-    ("flowpolicy", "velocity", "max", "xyz"), ("flowpolicy", "sample", "max", "xyz"),
-    ("ddim", "velocity", "max", "xyz"),
-    ("flowpolicy", "velocity", "max+mean", "xyz"), ("flowpolicy", "velocity", "max", "fourier")])
-def test_onnx_equals_torch(method, prediction, pooling, encoding):
-    policy = fold_policy(_policy(method, prediction, pooling, encoding))
+@pytest.mark.parametrize("method, prediction, pooling, encoding, hand_xyz", [
+    ("flowpolicy", "velocity", "max", "xyz", ()), ("flowpolicy", "sample", "max", "xyz", ()),
+    ("ddim", "velocity", "max", "xyz", ()),
+    ("flowpolicy", "velocity", "max+mean", "xyz", ()), ("flowpolicy", "velocity", "max", "fourier", ()),
+    ("flowpolicy", "velocity", "max", "fourier", (2, 3, 4))])
+def test_onnx_equals_torch(method, prediction, pooling, encoding, hand_xyz):
+    policy = fold_policy(_policy(method, prediction, pooling, encoding, hand_xyz))
     onnx = OnnxPolicy.build(policy, threads=1)  # build() itself checks batches 1 and 3
     inputs = _example(policy, 5, seed=7)
     with torch.inference_mode():

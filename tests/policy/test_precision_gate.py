@@ -2,6 +2,7 @@
 action units, NaN and shape mismatches refused."""
 import numpy as np
 import pytest
+import torch
 
 from flowpolicy.policy.precision_gate import (DEFAULT_TOLERANCE, GateError, check, dataset_observations,
                                               synthetic_observations)
@@ -29,6 +30,13 @@ def test_synthetic_observations_lie_within_the_training_ranges(policy):
     assert obs.points.std() > 0.1  # spread over the range, not one point
     again = synthetic_observations(policy, n=8)
     np.testing.assert_array_equal(obs.points, again.points)  # seeded: every load gates on the same inputs
+
+
+def test_with_a_hand_frame_synthetic_points_lie_within_the_range_around_the_drawn_hand():
+    hand = make_tiny_policy(hand_xyz=(0, 1, 2))
+    obs = synthetic_observations(hand, n=8)
+    seen = hand.encoder_points(torch.from_numpy(obs.points), torch.from_numpy(obs.agent_pos))
+    assert seen.abs().max() <= 1 + 1e-5 and seen.std() > 0.1
 
 
 def test_differences_are_measured_in_normalized_action_units(policy):

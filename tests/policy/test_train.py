@@ -316,6 +316,19 @@ def test_fp_train_augment_shift_trains_on_moved_scenes_and_records_it(tmp_path, 
     assert any(not torch.equal(wp[k], ws[k]) for k in wp)            # the moved scenes changed the updates
 
 
+def test_fp_train_point_frame_hand_takes_the_first_state_xyz_and_needs_it(toy, tmp_path, capsys):
+    with_xyz = _with_state_xyz(make_toy_dataset(tmp_path / "toy.zarr", episodes=3, length=20, n_points=32),
+                               [[3, 4, 5], [0, 1, 2]])
+    out = tmp_path / "m.pt"
+    assert train_cli.main(["--data", str(with_xyz), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                           "--batch-size", "8", "--point-frame", "hand", "--no-progress"]) == 0
+    assert load_checkpoint(out).config.network.hand_xyz == (3, 4, 5)
+    assert train_cli.main(["--data", str(toy), "--out", str(tmp_path / "n.pt"), "--point-frame", "hand"]) == 2
+    err = capsys.readouterr().err
+    assert "--point-frame hand needs to know which state dims" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "n.pt").exists()
+
+
 def test_fp_train_augment_shift_bad_inputs(toy, tmp_path, capsys):
     out = tmp_path / "m.pt"
     assert train_cli.main(["--data", str(toy), "--out", str(out), "--augment-shift", "0.02"]) == 2
