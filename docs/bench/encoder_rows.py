@@ -21,14 +21,16 @@ CHECKPOINTS = {"xyz": "runs/probes/shift2cm-steps4000-bf16/bin-picking/flowpolic
                "fourier": "runs/probes/fourier-shift2cm-steps4000-bf16/bin-picking/flowpolicy-s0.pt"}
 
 torch.set_num_threads(2)
-clouds_all = torch.from_numpy(np.asarray(read_dataset("runs/results/data/bin-picking.zarr").data["point_cloud"]))
+demos = read_dataset("runs/results/data/bin-picking.zarr").data
+clouds_all = torch.from_numpy(np.asarray(demos["point_cloud"]))
 pick = torch.randint(0, clouds_all.shape[0], (128,), generator=torch.Generator().manual_seed(0))
 clouds = clouds_all[pick][:, :512, :3].float().contiguous()                   # (128, 512, 3)
+states = torch.from_numpy(np.asarray(demos["state"]))[pick].float()           # (128, Ds)
 offset = 512 * torch.arange(128).unsqueeze(1)
 out = {}
 for name, path in CHECKPOINTS.items():
     policy = load_checkpoint(path).policy
-    enc, seen = policy.encoder.points, policy.point_normalizer.normalize(clouds)     # as Policy.encode feeds it
+    enc, seen = policy.encoder.points, policy.encoder_points(clouds, states)         # as Policy.encode feeds it
     enc.train()
     enc.requires_grad_(True)
     enc.argmax_search = "bf16-rounded"
