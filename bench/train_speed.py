@@ -15,6 +15,8 @@ drifts during the run moves them alike. Candidates (`CANDIDATES`: `TrainConfig.k
   autocast-bf16  fast, every forward pass under bfloat16 autocast (slower: not an fp-train option)
   fast-bf16-meanpool  fast-bf16 with the point encoder's channels mean-pooled beside the max (fp-train
               --point-pooling max+mean: another network, so its held-out MSE is its own, not the same curve)
+  fast-bf16-fourier   fast-bf16 with Fourier features of the points (fp-train --point-encoding fourier, 6
+              octaves); fast-bf16-fourier2 the same with --fourier-octaves 2 (other networks, as meanpool)
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import numpy as np
 import torch
 
 from flowpolicy.policy.allocator import retain_freed_memory
-from flowpolicy.policy.config import make_config
+from flowpolicy.policy.config import NetworkConfig, make_config
 from flowpolicy.policy.dataset import DatasetWriter, read_dataset
 from flowpolicy.policy.train import TrainConfig, train
 
@@ -39,6 +41,7 @@ CANDIDATES = {
     "autocast-bf16": {"kernels": "fast", "precision": "bf16-autocast"},
     "fast-bf16-meanpool": {"kernels": "fast", "precision": "bf16", "point_pooling": "max+mean"},
     "fast-bf16-fourier": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier"},
+    "fast-bf16-fourier2": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier", "fourier_octaves": 2},
 }
 
 
@@ -69,7 +72,8 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
                     cfg = make_config(preset, n_points=n_points, state_dim=replay.data["state"].shape[1],
                                       action_dim=replay.data["action"].shape[1], method=method,
                                       point_pooling=settings.pop("point_pooling", "max"),
-                                      point_encoding=settings.pop("point_encoding", "xyz"))
+                                      point_encoding=settings.pop("point_encoding", "xyz"),
+                                      fourier_octaves=settings.pop("fourier_octaves", NetworkConfig.fourier_octaves))
                     tc = TrainConfig(steps=n, batch_size=batch_size, lr=lr, warmup_steps=min(200, n // 10),
                                      val_episodes=1, ckpt_every=n, eval_every=eval_every_, **settings)
                     return train(replay, cfg, tc, Path(tmp) / f"{preset}-{method}-{name}.pt", task="synthetic",

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from flowpolicy.bench import cli
+from flowpolicy.policy.config import NetworkConfig
 
 
 def test_nfe_writes_its_figures(tmp_path):
@@ -80,6 +81,22 @@ def test_train_speed_compares_the_candidates_side_by_side(tmp_path, capsys):
     assert cli.main(["train", "--presets", "tiny", "--candidates", "fast,turbo"]) == 2
     assert "unknown training candidate(s) turbo" in capsys.readouterr().err
     assert cli.main(["train", "--presets", "tiny", "--data", str(tmp_path / "missing.zarr")]) == 2
+
+
+def test_train_speed_trains_each_fourier_candidate_with_its_octaves(tmp_path, monkeypatch):
+    from flowpolicy.bench import train_speed
+    seen = []
+    real_train = train_speed.train
+
+    def recording_train(replay, cfg, tc, out, **kw):
+        seen.append((cfg.network.point_encoding, cfg.network.fourier_octaves))
+        return real_train(replay, cfg, tc, out, **kw)
+
+    monkeypatch.setattr(train_speed, "train", recording_train)
+    train_speed.run(("tiny",), n_points=32, batch_size=8, steps=2, candidates=("fast-bf16", "fast-bf16-fourier2",
+                    "fast-bf16-fourier"), rounds=1, round_steps=2)
+    assert set(seen) == {("xyz", NetworkConfig.fourier_octaves), ("fourier", 2),
+                         ("fourier", NetworkConfig.fourier_octaves)}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on machines without a GPU")
