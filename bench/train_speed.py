@@ -17,6 +17,9 @@ drifts during the run moves them alike. Candidates (`CANDIDATES`: `TrainConfig.k
               --point-pooling max+mean: another network, so its held-out MSE is its own, not the same curve)
   fast-bf16-fourier   fast-bf16 with Fourier features of the points (fp-train --point-encoding fourier, 6
               octaves); fast-bf16-fourier2 the same with --fourier-octaves 2 (other networks, as meanpool)
+  ...-compiled  the same with the arg-max search compiled (fp-train --compile-search)
+A round's speed leaves out its first step, where a compiled candidate compiles (`first_step_s` of each round:
+what a training run pays once).
 """
 from __future__ import annotations
 
@@ -42,6 +45,9 @@ CANDIDATES = {
     "fast-bf16-meanpool": {"kernels": "fast", "precision": "bf16", "point_pooling": "max+mean"},
     "fast-bf16-fourier": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier"},
     "fast-bf16-fourier2": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier", "fourier_octaves": 2},
+    "fast-bf16-compiled": {"kernels": "fast", "precision": "bf16", "compile_search": True},
+    "fast-bf16-fourier2-compiled": {"kernels": "fast", "precision": "bf16", "point_encoding": "fourier",
+                                    "fourier_octaves": 2, "compile_search": True},
 }
 
 
@@ -60,6 +66,8 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
     unknown = sorted(set(candidates) - set(CANDIDATES))
     if unknown:
         raise ValueError(f"unknown training candidate(s) {', '.join(unknown)}; choose from {', '.join(CANDIDATES)}")
+    if round_steps < 2:
+        raise ValueError(f"round_steps must be at least 2 (a round's first step is not timed), got {round_steps}")
     retain_freed_memory()
     results = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,9 +88,12 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
                                  progress=False)
 
                 ms = {name: [] for name in candidates}
+                first = {name: [] for name in candidates}
                 for _ in range(rounds):
                     for name in candidates:
-                        ms[name].append(1000 * timed(name, round_steps, round_steps).seconds / round_steps)
+                        res = timed(name, round_steps, round_steps)
+                        ms[name].append(1000 * (res.seconds - res.first_step_seconds) / (round_steps - 1))
+                        first[name].append(res.first_step_seconds)
                 base = None
                 for name in candidates:
                     t0 = time.perf_counter()
@@ -91,6 +102,7 @@ def run(presets=("cpu-small",), n_points: int = 512, batch_size: int = 64, steps
                         "preset": preset, "method": method, "candidate": name, **CANDIDATES[name],
                         "n_points": n_points, "batch_size": batch_size, "steps": steps,
                         "ms_per_step": float(np.median(ms[name])), "ms_per_step_rounds": ms[name],
+                        "first_step_s_rounds": first[name],
                         "steps_per_s": 1000 / float(np.median(ms[name])),
                         "curve_ms_per_step": 1000 * res.seconds / steps, "wall_s": time.perf_counter() - t0,
                         "val_mse": [{"step": h["step"], "val_mse": h.get("val_mse")} for h in res.history],

@@ -6,6 +6,8 @@ paper preset); the U-Net is conditioned on the features of all `n_obs_steps` ste
 """
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import nn
 
@@ -63,6 +65,13 @@ class PointEncoder(nn.Module):
         # faster where the CPU has no bf16 units). With either bf16 search a channel may take a point within bf16
         # rounding of its true maximum (fp-train --precision bf16; docs/training.md).
         self.argmax_search = "fp32"
+        # True: the search runs as one torch.compile'd graph, which fuses its per-level passes (Linear, rounding,
+        # LayerNorm, ReLU) and so takes fewer trips through memory; the casts to bf16 are kept as written
+        # (emulate_precision_casts), so it finds the points the eager search does, up to the order of summation.
+        # Falls back to the eager search, with a warning, where it cannot compile (no C++ compiler: fp-train
+        # --compile-search; docs/training.md).
+        self.compile_search = False
+        self._compiled_search = None
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         if self.training and self.argmax_backward and torch.is_grad_enabled():
@@ -91,10 +100,9 @@ class PointEncoder(nn.Module):
         b, n = points.shape[:2]
         with_mean = self.pooling == "max+mean"
         with torch.no_grad():
-            # A few clouds at a time, so that each level's activations stay in the CPU's cache.
             autocast = self.argmax_search == "bf16-kernels"
             with torch.autocast(points.device.type, dtype=torch.bfloat16, enabled=autocast):
-                found = [self._search(chunk, with_mean) for chunk in points.split(self.ARGMAX_CHUNK)]
+                found = self._search_chunks(points, with_mean)
             arg = torch.cat([a for a, _ in found])                                    # (B, C)
             offset = n * torch.arange(b, device=points.device).unsqueeze(1)
             key = arg + offset                                                        # (B, C) row of (B*N, 3)
@@ -110,6 +118,23 @@ class PointEncoder(nn.Module):
         drawn_mean = h[where[:, c:]].mean(dim=1)                                      # (B, m, C) -> (B, C)
         mean = torch.cat([m for _, m in found]).float() + drawn_mean - drawn_mean.detach()
         return torch.cat([pooled, mean], dim=-1)
+
+    def _search_chunks(self, points: torch.Tensor, with_mean: bool) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+        """_search of points (B, N, 3) a few clouds at a time (so that each level's activations stay in the CPU's
+        cache), compiled where compile_search asks for it."""
+        chunks = points.split(self.ARGMAX_CHUNK)
+        if self.compile_search:
+            if self._compiled_search is None:
+                self._compiled_search = torch.compile(self._search, dynamic=False,
+                                                      options={"emulate_precision_casts": True})
+            try:
+                return [self._compiled_search(chunk, with_mean) for chunk in chunks]
+            except Exception as e:   # the compiler's failures have no common type; the eager search is the same
+                reason = (str(e).strip().splitlines() or [""])[0]
+                warnings.warn(f"the point encoder's arg-max search could not be compiled, so it runs eagerly "
+                              f"({type(e).__name__}: {reason})", RuntimeWarning, stacklevel=2)
+                self.compile_search, self._compiled_search = False, None
+        return [self._search(chunk, with_mean) for chunk in chunks]
 
     def _search(self, points: torch.Tensor, with_mean: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         """points (b, N, 3) -> each channel's arg-max point (b, C) and, with_mean, the channels' mean over the

@@ -54,6 +54,8 @@ class TrainConfig:
     # "reference": autograd through every point, stock convolutions and AdamW, for fp-bench train's
     # side-by-side figure; "fast" computes the same gradients for less (docs/training.md).
     kernels: str = "fast"
+    # With "fast": the arg-max search as one compiled graph (PointEncoder.compile_search; docs/training.md).
+    compile_search: bool = False
     # Each training window's cloud and state positions move by one random horizontal offset of up to this many
     # metres (0: off); state_xyz names the state dims that hold world-frame x, y, z (policy/augment.py).
     augment_shift: float = 0.0
@@ -64,6 +66,8 @@ class TrainConfig:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.kernels not in ("fast", "reference"):
             raise ValueError(f"kernels must be 'fast' or 'reference', got {self.kernels!r}")
+        if self.compile_search and self.kernels != "fast":
+            raise ValueError("compile_search needs kernels 'fast': the reference kernels have no arg-max search")
         for name in ("steps", "batch_size", "ckpt_every", "eval_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -86,6 +90,9 @@ class TrainResult:
     final_loss: float
     val_mse: float | None
     history: list[dict] = field(default_factory=list)
+    # Of `seconds`, those of this call's first step, where anything compiled is compiled (fp-bench train
+    # times the steps after it).
+    first_step_seconds: float = 0.0
 
 
 def cosine_with_warmup(step: int, warmup: int, total: int) -> float:
@@ -160,7 +167,7 @@ def train(
                            torch.from_numpy(data.data["state"]), torch.from_numpy(data.data["action"]))
     policy.to(device).train()
     search = argmax_search(tc.precision, device.type)
-    _use_kernels(policy, tc.kernels, search)
+    _use_kernels(policy, tc.kernels, search, tc.compile_search)
     ema = EMA(policy)
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay,
                             fused=tc.kernels == "fast" or None)
@@ -196,6 +203,7 @@ def train(
     bar = _progress(tc.steps, step, progress)
     loss_avg = None
     t0 = time.perf_counter() - elapsed
+    start, resumed_at, first_step_seconds = step, elapsed, 0.0
     while step < tc.steps:
         rows = _batch_rows(step, len(windows), tc.batch_size, tc.seed)
         points, agent_pos, action = windows.batch(rows, device)
@@ -210,6 +218,8 @@ def train(
         loss = terms.loss.item()
         loss_avg = loss if loss_avg is None else 0.98 * loss_avg + 0.02 * loss
         elapsed = time.perf_counter() - t0
+        if step == start + 1:
+            first_step_seconds = elapsed - resumed_at
         if step % tc.eval_every == 0 or step == tc.steps:
             rec = {"step": step, "loss": loss_avg, "lr": sched.get_last_lr()[0], "seconds": round(elapsed, 2)}
             if val is not None:
@@ -225,7 +235,8 @@ def train(
         bar.update(1)
     bar.close()
     val_mse = history[-1].get("val_mse") if history else None
-    return TrainResult(path=out, steps=step, seconds=elapsed, final_loss=loss_avg or 0.0, val_mse=val_mse, history=history)
+    return TrainResult(path=out, steps=step, seconds=elapsed, final_loss=loss_avg or 0.0, val_mse=val_mse,
+                       history=history, first_step_seconds=first_step_seconds)
 
 
 def argmax_search(precision: str, device: str) -> str:
@@ -237,11 +248,12 @@ def argmax_search(precision: str, device: str) -> str:
     return {"bf16-native": "bf16-kernels", "bf16-rounded": "bf16-rounded"}.get(precision, "fp32")
 
 
-def _use_kernels(policy: Policy, kernels: str, search: str) -> None:
+def _use_kernels(policy: Policy, kernels: str, search: str, compile_search: bool) -> None:
     for m in policy.modules():
         if isinstance(m, PointEncoder):
             m.argmax_backward = kernels == "fast"
             m.argmax_search = search
+            m.compile_search = compile_search
         elif isinstance(m, LiveTapConv1d):
             m.live = kernels == "fast"
 

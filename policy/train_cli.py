@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bf16: the point encoder finds each channel's maximum point in bfloat16, faster on CPUs "
                         "with AMX or AVX512-BF16 and as fast as fp32 on others, where the same bf16 values come "
                         "from fp32 arithmetic (values, gradients, weights and optimizer state stay fp32)")
+    p.add_argument("--compile-search", action="store_true",
+                   help="compile the point encoder's arg-max search (torch.compile; needs a C++ compiler, else it "
+                        "runs eagerly with a warning): the same points, found faster (docs/training.md)")
     p.add_argument("--point-pooling", default=NetworkConfig.point_pooling, choices=POINT_POOLINGS,
                    help="how the point encoder pools its per-point channels: max (DP3's; only each channel's "
                         "maximum point shapes the condition) or max+mean (the mean beside it: every point does; "
@@ -181,7 +184,7 @@ def main(argv: list[str] | None = None, *, parser: argparse.ArgumentParser | Non
         tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(warmup, steps),
                          seed=args.seed, ckpt_every=min(args.ckpt_every, steps), eval_every=min(args.eval_every, steps),
                          val_episodes=args.val_episodes, device=resolve_device(args.device), precision=args.precision,
-                         augment_shift=args.augment_shift, state_xyz=state_xyz)
+                         augment_shift=args.augment_shift, state_xyz=state_xyz, compile_search=args.compile_search)
     except (DatasetError, ValueError) as e:
         return fail("fp-train", str(e))
     if tc.precision == "bf16" and tc.device == "cpu" and bf16_emulated():

@@ -1,3 +1,5 @@
+import shutil
+
 import pytest
 import torch
 
@@ -132,6 +134,53 @@ def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
     enc.argmax_search = "bf16-rounded"                # and the training path takes its values from those points
     out = enc.train()(pts)
     assert torch.allclose(out, enc.projection(enc.mlp(pts).max(dim=-2).values), atol=0.05)
+
+
+def _trained_like_encoder(encoding: str = "xyz") -> PointEncoder:
+    torch.manual_seed(0)
+    enc = PointEncoder((64, 128, 256), 64, encoding=encoding, fourier_octaves=2)
+    for m in enc.mlp:
+        if isinstance(m, torch.nn.LayerNorm):   # away from the initial affine (1, 0), as a trained one is
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    return enc
+
+
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
+                    reason="torch.compile on the CPU needs a C++ compiler")
+def test_the_compiled_search_finds_the_points_the_eager_search_finds(recwarn):
+    """Compiled, the rounded bf16 search keeps its casts: it takes the eager rounded search's points up to the
+    order of summation, not those the fp32 search takes."""
+    enc = _trained_like_encoder()
+    pts = torch.rand(32, 512, 3) * 0.5
+    with torch.no_grad():
+        enc.argmax_search = "fp32"
+        fp32 = torch.cat([a for a, _ in enc._search_chunks(pts, False)])
+        enc.argmax_search = "bf16-rounded"
+        eager = torch.cat([a for a, _ in enc._search_chunks(pts, False)])            # (32, 256)
+        enc.compile_search = True
+        compiled = torch.cat([a for a, _ in enc._search_chunks(pts, False)])
+    assert enc.compile_search and not [w for w in recwarn if "could not be compiled" in str(w.message)]
+    same = (compiled == eager).float().mean().item()
+    assert same >= 0.995
+    assert (fp32 == eager).float().mean().item() < same - 0.05
+
+
+def test_a_search_that_cannot_compile_runs_eagerly_with_a_warning(monkeypatch):
+    def no_compiler(fn, **kw):
+        def fails(*a, **k):
+            raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found\n(traceback lines)")
+        return fails
+
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    enc = _trained_like_encoder().train()
+    pts = torch.rand(4, 64, 3)
+    expected = enc(pts)
+    enc.compile_search = True
+    with pytest.warns(RuntimeWarning, match=r"could not be compiled, so it runs eagerly \(RuntimeError: "
+                                            r"InvalidCxxCompiler: no working C\+\+ compiler found\)$"):
+        out = enc(pts)
+    assert torch.equal(out, expected) and not enc.compile_search       # and it does not try again
 
 
 def test_a_bf16_network_runs_in_bf16_end_to_end():

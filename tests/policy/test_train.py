@@ -267,6 +267,8 @@ def test_bf16_training_keeps_fp32_weights_and_learns(toy, tmp_path, capsys):
         TrainConfig(precision="fp16")
     with pytest.raises(ValueError, match="kernels must be"):
         TrainConfig(kernels="turbo")
+    with pytest.raises(ValueError, match="compile_search needs kernels 'fast'"):
+        TrainConfig(kernels="reference", compile_search=True)
 
 
 @pytest.mark.parametrize("emulated", [True, False])
@@ -284,6 +286,22 @@ def test_bf16_on_a_cpu_without_bf16_units_searches_on_rounded_values_and_says_so
     assert train_cli.main(argv + ["--out", str(tmp_path / "f.pt")]) == 0       # fp32: nothing to say
     assert "AMX" not in capsys.readouterr().err
     assert load_checkpoint(tmp_path / "f.pt").provenance["argmax_search"] == "fp32"
+
+
+def test_compile_search_reaches_the_point_encoder_and_the_checkpoint(toy, tmp_path, monkeypatch):
+    compiled = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compiled.append(kw) or fn)   # records, runs eagerly
+    argv = ["--data", str(toy), "--out", str(tmp_path / "c.pt"), "--preset", "tiny", "--steps", "2",
+            "--batch-size", "8", "--no-progress", "--n-points", "16", "--device", "cpu"]
+    assert train_cli.main(argv + ["--compile-search"]) == 0
+    assert compiled == [{"dynamic": False, "options": {"emulate_precision_casts": True}}]   # once, for the run
+    assert load_checkpoint(tmp_path / "c.pt").provenance["train"]["compile_search"] is True
+    assert train_cli.main(argv + ["--out", str(tmp_path / "e.pt")]) == 0 and len(compiled) == 1
+    assert load_checkpoint(tmp_path / "e.pt").provenance["train"]["compile_search"] is False
+    result = train(read_dataset(toy), make_config("tiny", n_points=16, state_dim=9, action_dim=4),
+                   TrainConfig(steps=3, batch_size=8, ckpt_every=3, eval_every=3), tmp_path / "t.pt",
+                   task="toy", progress=False)
+    assert 0 < result.first_step_seconds < result.seconds
 
 
 def test_each_precision_names_its_arg_max_search(monkeypatch):
