@@ -143,7 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--steps", type=int, default=20)
     tr.add_argument("--methods", default="flowpolicy")
     tr.add_argument("--candidates", default="reference,fast,fast-bf16",
-                    help="comma-separated, the first is the baseline of the ratios: reference, fast, fast-bf16, autocast-bf16")
+                    help="comma-separated, the first is the baseline of the ratios: reference, fast, fast-bf16, "
+                         "fast-bf16-compiled, ... (an unknown name lists them all; bench/train_speed.py says what "
+                         "each is)")
     tr.add_argument("--data", help="a demo dataset (fp-collect output): real held-out MSE (default: generated data)")
     tr.add_argument("--eval-every", type=int, help="steps between held-out MSE points (default: once, at the end)")
     tr.add_argument("--lr", type=float, default=1e-3)
