@@ -81,6 +81,8 @@ def test_train_speed_compares_the_candidates_side_by_side(tmp_path, capsys):
     assert cli.main(["train", "--presets", "tiny", "--candidates", "fast,turbo"]) == 2
     assert "unknown training candidate(s) turbo" in capsys.readouterr().err
     assert cli.main(["train", "--presets", "tiny", "--data", str(tmp_path / "missing.zarr")]) == 2
+    assert cli.main(["train", "--presets", "tiny", "--round-steps", "1"]) == 2
+    assert "round_steps must be at least 2" in capsys.readouterr().err
 
 
 def test_train_speed_trains_each_fourier_candidate_with_its_octaves(tmp_path, monkeypatch):

@@ -136,9 +136,9 @@ def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
     assert torch.allclose(out, enc.projection(enc.mlp(pts).max(dim=-2).values), atol=0.05)
 
 
-def _trained_like_encoder(encoding: str = "xyz") -> PointEncoder:
+def _trained_like_encoder() -> PointEncoder:
     torch.manual_seed(0)
-    enc = PointEncoder((64, 128, 256), 64, encoding=encoding, fourier_octaves=2)
+    enc = PointEncoder((64, 128, 256), 64)
     for m in enc.mlp:
         if isinstance(m, torch.nn.LayerNorm):   # away from the initial affine (1, 0), as a trained one is
             m.weight.data.uniform_(0.5, 1.5)
