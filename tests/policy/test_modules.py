@@ -112,15 +112,20 @@ def test_point_encoder_training_path_is_only_taken_with_autograd():
     assert torch.equal(out, enc.projection(enc.mlp(pts).max(dim=-2).values))
 
 
-def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
-    """fp32 arithmetic on bf16-rounded values gives bf16 kernels' activations up to the order of summation, so
-    both searches take the same arg-max points; the fp32 search takes other points for some channels."""
+def _trained_like_encoder() -> PointEncoder:
     torch.manual_seed(0)
     enc = PointEncoder((64, 128, 256), 64)
     for m in enc.mlp:
         if isinstance(m, torch.nn.LayerNorm):   # away from the initial affine (1, 0), as a trained one is
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.uniform_(-0.2, 0.2)
+    return enc
+
+
+def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
+    """fp32 arithmetic on bf16-rounded values gives bf16 kernels' activations up to the order of summation, so
+    both searches take the same arg-max points; the fp32 search takes other points for some channels."""
+    enc = _trained_like_encoder()
     pts = torch.rand(8, 512, 3) * 0.5
     with torch.no_grad():
         found = {}
@@ -134,16 +139,6 @@ def test_the_rounded_bf16_search_finds_the_points_that_bf16_kernels_find():
     enc.argmax_search = "bf16-rounded"                # and the training path takes its values from those points
     out = enc.train()(pts)
     assert torch.allclose(out, enc.projection(enc.mlp(pts).max(dim=-2).values), atol=0.05)
-
-
-def _trained_like_encoder() -> PointEncoder:
-    torch.manual_seed(0)
-    enc = PointEncoder((64, 128, 256), 64)
-    for m in enc.mlp:
-        if isinstance(m, torch.nn.LayerNorm):   # away from the initial affine (1, 0), as a trained one is
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.uniform_(-0.2, 0.2)
-    return enc
 
 
 @pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
