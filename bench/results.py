@@ -43,7 +43,8 @@ WORK, DOCS, REPORT = "runs/results", "docs/results", "docs/RESULTS.md"
 FLAGS = tuple(f.name for f in fields(Settings) if f.name != "demo_seed")    # the settings with a flag of their own
 HELP = {"rollout_episodes": "in-training simulator episodes per eval point (0: none)",
         "delta_t": "FlowPolicy's consistency time gap", "eval_seeds": "e.g. 0,1,2",
-        "point_encoding": "what the point encoder's MLP sees: xyz or fourier (fp-train --point-encoding)"}
+        "point_encoding": "what the point encoder's MLP sees: xyz or fourier (fp-train --point-encoding)",
+        "compile_search": "the encoder's arg-max search as one compiled graph (fp-train --compile-search)"}
 
 
 def hhmm(text: str) -> tuple[int, int]:
@@ -89,6 +90,9 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
     g = p.add_argument_group("settings (default: the declared matrix's; a changed setting needs fresh --work/--docs)")
     for name in FLAGS:
         default = data.SETTINGS[name]
+        if isinstance(default, bool):
+            g.add_argument("--" + name.replace("_", "-"), action=argparse.BooleanOptionalAction, help=HELP.get(name))
+            continue
         kind = int if default is None else {int: int, float: float, tuple: seeds}.get(type(default), str)
         g.add_argument("--" + name.replace("_", "-"), type=kind, help=HELP.get(name))
     return p

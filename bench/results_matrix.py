@@ -43,6 +43,8 @@ SETTINGS = {
     "precision": "fp32",        # fp-train --precision (bf16: the encoder's arg-max search in bfloat16)
     "augment_shift": 0.0,       # fp-train --augment-shift (metres; 0: off)
     "point_encoding": "xyz",    # fp-train --point-encoding (xyz: DP3's; fourier)
+    "fourier_octaves": 6,       # fp-train --fourier-octaves (with point_encoding fourier only)
+    "compile_search": False,    # fp-train --compile-search (the arg-max search as one compiled graph)
 }
 
 # TASK/METHOD/sSEED, in priority order: a session that runs out of time leaves the tail pending and a later
@@ -94,6 +96,15 @@ NEXT_MORE_RECIPES = {
                          "settings": {**NEXT["settings"], "augment_shift": 0.02, "point_encoding": "fourier"},
                          "runs": tuple(f"{task}/{method}/s0" for method in METHODS for task in
                                        ("assembly", "hammer", "door-open", "button-press-wall", "drawer-open"))},
+    # Two octaves and the compiled search, by the rule of docs/RESULTS.md ("Two octaves on assembly"), after hammer
+    # and sweep scored at least 33/40 with them within 20 minutes: set against the shift recipe's records.
+    "fourier2-shift2cm": {"folder": "dev-fourier2-shift2cm", "work": "runs/results-dev-fourier2-shift2cm",
+                          "report": "runs/results-dev-fourier2-shift2cm/RESULTS.md", "tables": "-fourier2-shift2cm",
+                          "against": "dev-shift2cm", "against_label": "the shift recipe",
+                          "settings": {**NEXT["settings"], "augment_shift": 0.02, "point_encoding": "fourier",
+                                       "fourier_octaves": 2, "compile_search": True},
+                          "runs": tuple(f"{task}/{method}/s0" for method in METHODS for task in
+                                        ("assembly", "hammer", "door-open", "button-press-wall", "drawer-open"))},
 }
 
 

@@ -66,6 +66,10 @@ def _check(s) -> None:
     from flowpolicy.policy.config import POINT_ENCODINGS
     if s.point_encoding not in POINT_ENCODINGS:
         raise ValueError(f"bad settings: point_encoding {s.point_encoding!r} ({' or '.join(POINT_ENCODINGS)})")
+    if s.fourier_octaves < 1 or (s.fourier_octaves != results_matrix.SETTINGS["fourier_octaves"]
+                                 and s.point_encoding != "fourier"):
+        raise ValueError(f"bad settings: fourier_octaves {s.fourier_octaves} (>= 1, and only with point_encoding "
+                         "fourier)")
 
 
 # What every run of a matrix shares: the fields of SETTINGS in bench/results_matrix.py, which says what each means.
@@ -75,7 +79,8 @@ Settings = make_dataclass("Settings", [(k, type(v)) for k, v in results_matrix.S
 
 
 # Settings a record made before the field existed was run with.
-ADDED_LATER = {"precision": "fp32", "augment_shift": 0.0, "point_encoding": "xyz"}
+ADDED_LATER = {"precision": "fp32", "augment_shift": 0.0, "point_encoding": "xyz", "fourier_octaves": 6,
+               "compile_search": False}
 
 
 def record_settings(rec: dict) -> dict:
@@ -128,7 +133,10 @@ def train_argv(run: Run, s: Settings, data: Path, ckpt: Path) -> list[str]:
             *(["--delta-t", f"{s.delta_t:g}"] if run.method == "flowpolicy" else []),
             *(["--precision", s.precision] if s.precision != "fp32" else []),
             *(["--augment-shift", f"{s.augment_shift:g}"] if s.augment_shift else []),
-            *(["--point-encoding", s.point_encoding] if s.point_encoding != "xyz" else [])]
+            *(["--point-encoding", s.point_encoding] if s.point_encoding != "xyz" else []),
+            *(["--fourier-octaves", str(s.fourier_octaves)]
+              if s.fourier_octaves != results_matrix.SETTINGS["fourier_octaves"] else []),
+            *(["--compile-search"] if s.compile_search else [])]
 
 
 def eval_argv(run: Run, s: Settings, ckpt: Path, out: Path) -> list[str]:
@@ -223,14 +231,18 @@ def flow_settings(cfg: dict) -> dict:
 def differences(header: dict, train: list[str]) -> str:
     """What a checkpoint was trained with that the fp-train argv `train` would not, e.g. "lr 0.001 != 0.0003"."""
     from flowpolicy.cli.train import build_parser      # fp-train's own parser (with the rollout options)
+    from flowpolicy.policy.train_cli import fourier_octaves_of
     a, prov, tc = build_parser().parse_args(train), header["provenance"], header["provenance"]["train"]
     had = {"method": header.get("method"), "preset": header["config"].get("preset"), "steps": prov.get("steps"),
            "batch_size": tc["batch_size"], "lr": tc["lr"], "warmup": tc["warmup_steps"], "seed": prov.get("seed"),
            "precision": tc.get("precision", "fp32"), "augment_shift": tc.get("augment_shift", 0.0),
-           "point_encoding": header["config"]["network"].get("point_encoding", "xyz")}
+           "point_encoding": header["config"]["network"].get("point_encoding", "xyz"),
+           "fourier_octaves": header["config"]["network"].get("fourier_octaves", ADDED_LATER["fourier_octaves"]),
+           "compile_search": tc.get("compile_search", False)}
     want = {"method": a.method, "preset": a.preset, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
             "warmup": min(a.warmup, a.steps), "seed": a.seed, "precision": a.precision,
-            "augment_shift": a.augment_shift, "point_encoding": a.point_encoding}
+            "augment_shift": a.augment_shift, "point_encoding": a.point_encoding,
+            "fourier_octaves": fourier_octaves_of(a), "compile_search": a.compile_search}
     if a.method == "flowpolicy":             # DDIM has no consistency pairs
         had.update(flow_settings(header["config"]))
         want.update({k: getattr(a, k) for k in FLOW_FIELDS})

@@ -188,7 +188,9 @@ def test_a_checkpoint_from_other_settings_is_refused_in_one_line(pipeline, tmp_p
     for flags, says in ((["--lr", "3e-4"], "lr 0.001 != 0.0003"), (["--delta-t", "0.1"], "delta_t 0.25 != 0.1"),
                         (["--batch-size", "4"], "batch_size 8 != 4"), (["--precision", "bf16"], "precision fp32 != bf16"),
                         (["--augment-shift", "0.01"], "augment_shift 0.0 != 0.01"),
-                        (["--point-encoding", "fourier"], "point_encoding xyz != fourier")):
+                        (["--point-encoding", "fourier"], "point_encoding xyz != fourier"),
+                        (["--point-encoding", "fourier", "--fourier-octaves", "2"], "fourier_octaves 6 != 2"),
+                        (["--compile-search"], "compile_search False != True")):
         assert results.main(_args(tmp_path, "--runs", RUN, *flags), commands=Fakes()) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "trained with other settings" in err[0] and says in err[0]
@@ -408,6 +410,30 @@ def test_the_declared_development_fourier_recipe_differs_from_the_shift_recipe_i
     assert "--point-encoding" not in results_stages.train_argv(run, Settings(**results_matrix.SETTINGS), data, ckpt)
     with pytest.raises(ValueError, match="bad settings: point_encoding 'sine'"):
         Settings(**{**results_matrix.SETTINGS, "point_encoding": "sine"})
+
+
+def test_the_declared_two_octave_recipe_differs_from_the_shift_recipe_in_its_encoding_and_search_alone():
+    more, shift = results_matrix.NEXT_MORE_RECIPES["fourier2-shift2cm"], results_matrix.NEXT_MORE_RECIPES["shift2cm"]
+    assert more["against"] == shift["folder"] and more["settings"] == {
+        **shift["settings"], "point_encoding": "fourier", "fourier_octaves": 2, "compile_search": True}
+    assert sorted(more["runs"]) == sorted(shift["runs"]) and more["runs"][:5] == tuple(
+        r for r in shift["runs"] if "/flowpolicy/" in r)
+    others = [results_matrix.NEXT_MORE_RECIPES[k] for k in ("shift2cm", "fourier-shift2cm")]
+    assert all({more["folder"], more["work"], more["report"]}.isdisjoint({o["folder"], o["work"], o["report"]})
+               for o in others)
+    m = results.matrix(results.build_parser().parse_args(["--next", "--recipe", "fourier2-shift2cm"]))
+    run, data, ckpt = m.runs[0], m.dataset("assembly"), m.ckpt(m.runs[0])
+    argv = results_stages.train_argv(run, m.settings, data, ckpt)
+    assert argv[argv.index("--fourier-octaves") + 1] == "2" and "--compile-search" in argv
+    plain = results_stages.train_argv(run, Settings(**results_matrix.SETTINGS), data, ckpt)
+    assert "--fourier-octaves" not in plain and "--compile-search" not in plain
+    given = results.matrix(results.build_parser().parse_args(["--compile-search", "--point-encoding", "fourier",
+                                                               "--fourier-octaves", "3"]))
+    assert (given.settings.compile_search, given.settings.fourier_octaves) == (True, 3)
+    with pytest.raises(ValueError, match="bad settings: fourier_octaves 2 .*only with point_encoding fourier"):
+        Settings(**{**results_matrix.SETTINGS, "fourier_octaves": 2})
+    with pytest.raises(ValueError, match="bad settings: fourier_octaves 0"):
+        Settings(**{**results_matrix.SETTINGS, "point_encoding": "fourier", "fourier_octaves": 0})
 
 
 def test_next_without_a_declared_next_matrix_is_one_clear_error(capsys):
