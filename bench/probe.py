@@ -139,6 +139,7 @@ def run_probe(run: Run, s: Settings, name: str, data_work: Path, work: Path, doc
            "point_pooling": header["config"]["network"].get("point_pooling", "max"),
            "point_encoding": header["config"]["network"].get("point_encoding", "xyz"),
            "fourier_octaves": header["config"]["network"].get("fourier_octaves", NetworkConfig.fourier_octaves),
+           "compile_search": tc.get("compile_search", False),
            "point_frame": "hand" if header["config"]["network"].get("hand_xyz") else "world",
            "final_val_mse": next((r["val_mse"] for r in reversed(history) if r.get("val_mse") is not None), None),
            "validation": {**success(summary["per_seed_success_rate"], summary["episodes"]),

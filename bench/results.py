@@ -178,7 +178,7 @@ def _own_matrix(args, decl: dict, defaults: Settings, runs: tuple, command: str,
     beside, against = (Path(DOCS) / decl[k] if k in decl else None for k in ("beside", "against"))
     return Matrix(runs, replace(defaults, **decl["settings"]), Path(decl["work"]), Path(DOCS) / decl["folder"],
                   Path(decl.get("report", REPORT)), {}, command, decl.get("tables", ""), beside, against,
-                  decl.get("against_label", "the test recipe"))
+                  decl.get("against_label", "the test set" if flag == "--test" else "the test recipe"))
 
 
 # The module whose main() each program of the recorded command lines is (pyproject's console scripts): the
@@ -326,7 +326,8 @@ def main(argv: list[str] | None = None, *, commands: Commands | None = None, dat
             run_all(m, runs, commands or project_commands(), log, args.no_train_after)
         # the report covers the whole declared matrix (unrun rows show as pending) plus any extra runs
         if args.test:
-            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside, m.against)
+            build_test(m.report, m.docs, list(m.runs), m.command, data, m.tables, m.beside, m.against,
+                       m.against_label)
         else:
             build(m.report, m.docs, list(dict.fromkeys([*m.runs, *runs])), m.command, m.tables, m.against,
                   data.DEV_TASKS, m.against_label)

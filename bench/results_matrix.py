@@ -163,4 +163,13 @@ TEST_MORE_RECIPES = {
     "shift2cm": {"work": "runs/results-test-shift2cm", "folder": "test-shift2cm", "tables": "-shift2cm",
                  "settings": {**TEST["settings"], "augment_shift": 0.02}, "against": TEST["folder"],
                  "runs": tuple(f"{task}/{method}/s0" for task in _RECIPE_ORDER for method in METHODS)},
+    # Two octaves of Fourier features and the compiled search beside the shift, by the rule of docs/RESULTS.md ("The
+    # development tasks with two octaves and the compiled search"), after its five FlowPolicy runs kept the
+    # five-task goal: set against the shift recipe's test table.
+    "fourier2-shift2cm": {"work": "runs/results-test-fourier2-shift2cm", "folder": "test-fourier2-shift2cm",
+                          "tables": "-fourier2-shift2cm", "against": "test-shift2cm",
+                          "against_label": "the shift recipe",
+                          "settings": {**TEST["settings"], "augment_shift": 0.02, "point_encoding": "fourier",
+                                       "fourier_octaves": 2, "compile_search": True},
+                          "runs": tuple(f"{task}/{method}/s0" for task in _RECIPE_ORDER for method in METHODS)},
 }

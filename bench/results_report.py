@@ -140,6 +140,12 @@ def probe_spec(p: dict) -> dict:
             "n_obs_steps": args.n_obs_steps, "horizon": args.horizon, "n_action_steps": args.n_action_steps}
 
 
+def compiled_search(probe: dict) -> bool:
+    """Whether a probe trained with fp-train --compile-search; a record from before the field says so in its
+    train command."""
+    return probe.get("compile_search", "--compile-search" in probe["commands"]["train"].split())
+
+
 def probe_table(probes: list[dict]) -> list[str]:
     """The recorded probes, by task; a FlowPolicy probe's delta_t cell names its other non-default settings."""
     from flowpolicy.policy.config import ConsistencyConfig as ref, NetworkConfig, PolicySpec
@@ -170,7 +176,8 @@ def probe_table(probes: list[dict]) -> list[str]:
                    f"{f', {pool}-pooled' if (pool := p.get('point_pooling', 'max')) != 'max' else ''}"
                    f"{f', {enc} features' if (enc := p.get('point_encoding', 'xyz')) != 'xyz' else ''}"
                    f"{f' ({k} octaves)' if enc == 'fourier' and (k := p.get('fourier_octaves', octaves)) != octaves else ''}"
-                   f"{', hand frame' if p.get('point_frame', 'world') == 'hand' else ''} |")
+                   f"{', hand frame' if p.get('point_frame', 'world') == 'hand' else ''}"
+                   f"{', compiled search' if compiled_search(p) else ''} |")
     return out
 
 
@@ -253,7 +260,8 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-pending-shift2cm": "Pending runs of the test set with the scene shift",
           "test-against-shift2cm": "The test set with and without the scene shift",
           "dev-against-shift2cm": "The development tasks with and without the scene shift",
-          "dev-against-fourier-shift2cm": "The development tasks with and without Fourier features"}
+          "dev-against-fourier-shift2cm": "The development tasks with and without Fourier features",
+          "dev-against-fourier2-shift2cm": "The development tasks with and without 2 octaves and the compiled search"}
 
 
 def fill(text: str, name: str, lines: list[str], where: Path) -> str:
@@ -413,13 +421,13 @@ def recipe_table(first: dict, second: dict, recipe: str, groups: dict[str, str],
 
 
 def build_test(report: Path, docs: Path, declared: list, command: str, data, suffix: str = "",
-               beside: Path | None = None, against: Path | None = None) -> Path:
+               beside: Path | None = None, against: Path | None = None, base: str = "the test set") -> Path:
     """Rewrites the test-set tables of `report` from <docs>/*.json (the test matrix's records): the table by
     group, and the test runs still pending with the `command` that runs them; `suffix`: their markers' suffix
     (test-set<suffix>, test-pending<suffix>), for a second test table beside the first; `beside`: the records of
     the same recipe at another training seed, set side by side with these in the table test-seeds<suffix>;
-    `against`: the declared test table's records, which these (a later recipe's) are set against in the table
-    test-against<suffix>."""
+    `against`: the records of the test table these (a later recipe's) are set against in the table
+    test-against<suffix>; `base`: what that table calls its recipe."""
     runs, experts = load_results(docs) if docs.is_dir() else ({}, {})
     pending = [f"- `{_label(r)}`: `{command} --runs {_label(r)}`" for r in declared if tuple(r) not in runs]
     tables = {f"test-set{suffix}": test_table(runs, experts, data.TEST_TASKS, data.PAPER_GROUPS),
@@ -430,7 +438,7 @@ def build_test(report: Path, docs: Path, declared: list, command: str, data, suf
         tables[f"test-seeds{suffix}"] = seeds_table(first, runs, seeds, data.TEST_TASKS, data.PAPER_GROUPS)
     if against is not None:
         first = load_results(against)[0] if against.is_dir() else {}
-        tables[f"test-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), data.TEST_TASKS)
+        tables[f"test-against{suffix}"] = recipe_table(first, runs, suffix.lstrip("-"), data.TEST_TASKS, base)
     return _rewrite(report, tables)
 
 

@@ -151,6 +151,11 @@ def test_the_table_names_a_probe_s_non_default_flow_settings(root):
     assert "frame" not in probe_table([rec])[-1]
     assert probe_table([{**rec, "point_encoding": "fourier", "point_frame": "hand"}])[-1].endswith(
         " min, fourier features, hand frame |")
+    assert rec["compile_search"] is False and "compiled" not in probe_table([rec])[-1]
+    assert probe_table([{**rec, "compile_search": True}])[-1].endswith(" min, compiled search |")
+    old = {k: v for k, v in rec.items() if k != "compile_search"}       # a record from before the field
+    old["commands"] = {**rec["commands"], "train": rec["commands"]["train"] + " --compile-search"}
+    assert probe_table([old])[-1].endswith(" min, compiled search |")
     assert "| 0.05, alpha 0.01 |" in probe_table([{**rec, "alpha": 0.01, "prediction": "velocity", "num_segments": 2,
                                                    "pair_limit": "end"}])[-1]
 

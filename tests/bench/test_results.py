@@ -550,6 +550,7 @@ def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(
     assert "<!-- fp-bench results: test-set-shift1cm -->" in text and "<!-- fp-bench results: test-set -->" not in text
     assert "<!-- fp-bench results: test-against-shift1cm -->" in text
     assert "| easy | coffee-button | pending / 50.0 | pending |" in text       # against the (unrun) declared table
+    assert "| group | task | FlowPolicy test set / shift1cm % |" in text
     assert "`push/ddim/s0`: `fp-bench results --test --recipe shift1cm --runs push/ddim/s0`" in text
     assert not (tmp_path / "d").exists()
     _refused_in_one_line(
@@ -570,6 +571,24 @@ def test_the_declared_shift_recipe_differs_from_the_test_set_in_its_shift_alone(
         Settings(**{**results_matrix.SETTINGS, "augment_shift": -0.01})
 
 
+def test_the_declared_two_octave_test_table_differs_from_the_shift_recipe_in_its_encoding_and_search_alone(tmp_path):
+    more, shift = results_matrix.TEST_MORE_RECIPES["fourier2-shift2cm"], results_matrix.TEST_MORE_RECIPES["shift2cm"]
+    assert more["settings"] == {**shift["settings"], "point_encoding": "fourier", "fourier_octaves": 2,
+                                "compile_search": True}
+    assert more["settings"] == {**results_matrix.NEXT_MORE_RECIPES["fourier2-shift2cm"]["settings"],
+                                **results_matrix.TEST["settings"]}        # the development tasks' recipe
+    assert more["runs"] == shift["runs"] and more["against"] == shift["folder"]
+    assert {more["folder"], more["work"]}.isdisjoint({shift["folder"], shift["work"]})
+    m = results.matrix(results.build_parser().parse_args(["--test", "--recipe", "fourier2-shift2cm"]))
+    assert (m.against, m.against_label) == (Path(results.DOCS) / shift["folder"], "the shift recipe")
+    plain = results.matrix(results.build_parser().parse_args(["--test", "--recipe", "shift2cm"]))
+    assert plain.against_label == "the test set"
+    report = tmp_path / "R.md"
+    results_report.build_test(report, tmp_path / "none", list(m.runs), m.command, results_matrix, m.tables,
+                              against=tmp_path / "none", base=m.against_label)
+    assert "| group | task | FlowPolicy shift recipe / fourier2-shift2cm % |" in report.read_text()
+
+
 def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_demos_alone():
     more = results_matrix.TEST_MORE_DEMOS[20]
     assert more["settings"] == {**results_matrix.TEST["settings"], "demos": 20}
@@ -577,14 +596,15 @@ def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_de
     assert more["folder"] != results_matrix.TEST["folder"] and more["work"] != results_matrix.TEST["work"]
 
 
-@pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"], ["--recipe", "shift2cm"]])
+@pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"], ["--recipe", "shift2cm"],
+                                   ["--recipe", "fourier2-shift2cm"]])
 def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give(tmp_path, table):
     report = tmp_path / "RESULTS.md"
     report.write_text((REPO / "docs" / "RESULTS.md").read_text())
     m = results.matrix(results.build_parser().parse_args(["--test", *table]))
     beside, against = (REPO / p if p else None for p in (m.beside, m.against))
     results_report.build_test(report, REPO / m.docs, list(m.runs), m.command, results_matrix, m.tables, beside,
-                              against)
+                              against, m.against_label)
     assert report.read_text() == (REPO / "docs" / "RESULTS.md").read_text()
     for path in (REPO / m.docs).glob("*__s*.json"):
         rec = json.loads(path.read_text())
