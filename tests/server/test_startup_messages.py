@@ -4,6 +4,7 @@ echoed in errors cut to 128 characters, a warning for plaintext on a non-loopbac
 
 from __future__ import annotations
 
+import http.client
 import shutil
 import urllib.error
 import urllib.request
@@ -77,12 +78,21 @@ def test_plaintext_on_a_non_loopback_host_warns(tmp_path, capsys):
     assert rc == 2 and "warning" not in capsys.readouterr().err
 
 
+def serves_metrics(url: str) -> bool:
+    """Whether url answers with this server's metrics. A refused connection is not, and neither is
+    another protocol on the port: the kernel may hand the gRPC listener on 127.0.0.1 the same port
+    number that /metrics got on 127.0.0.2, and HTTP/2 frames are no HTTP/1 status line."""
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return b"flowpolicy_model_info" in r.read()
+    except (urllib.error.URLError, http.client.HTTPException, ConnectionError):
+        return False
+
+
 def test_metrics_host_sets_where_metrics_listens(tiny_model):
     srv = start_server([tiny_model], metrics_host="127.0.0.2")  # all of 127/8 is loopback on Linux
     try:
-        with urllib.request.urlopen(f"http://127.0.0.2:{srv.metrics_port}/metrics", timeout=5) as r:
-            assert b"flowpolicy_model_info" in r.read()
-        with pytest.raises(urllib.error.URLError):
-            urllib.request.urlopen(f"http://127.0.0.1:{srv.metrics_port}/metrics", timeout=5)
+        assert serves_metrics(f"http://127.0.0.2:{srv.metrics_port}/metrics")
+        assert not serves_metrics(f"http://127.0.0.1:{srv.metrics_port}/metrics")
     finally:
         srv.stop(grace=1.0)
