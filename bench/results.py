@@ -9,6 +9,8 @@
     fp-bench results --test --demos 20    # the test set with 20 demos (TEST_MORE_DEMOS): its own table beside it
     fp-bench results --test --train-seed 1  # a second training seed (TEST_MORE_SEEDS): its table, seeds side by side
     fp-bench results --test --recipe shift2cm  # the test set at a later recipe (TEST_MORE_RECIPES): its own table
+    fp-bench results --test --recipe fourier2-shift2cm --train-seed 1  # a recipe's second training seed
+                                          # (TEST_MORE_RECIPE_SEEDS): its table, the recipe's seeds side by side
     fp-bench results --next --recipe shift2cm  # the development tasks at that recipe (NEXT_MORE_RECIPES)
 
 The matrix is data: bench/results_matrix.py. A run's stages, each skipped when its output exists (so the matrix
@@ -78,7 +80,8 @@ def build_parser(data=results_matrix) -> argparse.ArgumentParser:
     p.add_argument("--test", action="store_true", help="the test set instead (TEST in bench/results_matrix.py): "
                    "test tasks, never tuned on; its own folders and settings, the report's test-set table")
     p.add_argument("--train-seed", type=int, metavar="N",
-                   help="with --test: the test table of training seed N (TEST_MORE_SEEDS; default 0, TEST's)")
+                   help="with --test: the test table of training seed N (TEST_MORE_SEEDS; with --recipe, "
+                   "TEST_MORE_RECIPE_SEEDS; default 0)")
     p.add_argument("--recipe", metavar="NAME",
                    help="with --test: the test table at the recipe declared under NAME (TEST_MORE_RECIPES); "
                    "with --next: the development tasks at it (NEXT_MORE_RECIPES)")
@@ -142,12 +145,22 @@ def declared_recipe(data, table: str, recipe: str, what: str) -> dict:
 
 def declared_test(args, data) -> tuple[dict, str]:
     """-> the test table that --test (with --demos N: the one declared at N demos; with --train-seed N: the one
-    declared at training seed N; with --recipe NAME: the one declared at that recipe) names, and its command."""
+    declared at training seed N; with --recipe NAME: the one declared at that recipe, and with --train-seed N
+    too, that recipe's at training seed N) names, and its command."""
     if args.recipe is not None:
-        if args.train_seed or (args.demos is not None and args.demos != data.SETTINGS["demos"]):
-            raise ValueError("--recipe and --demos / --train-seed name different test tables; give one")
+        if args.demos is not None and args.demos != data.SETTINGS["demos"]:
+            raise ValueError("--recipe and --demos name different test tables; give one")
         decl = declared_recipe(data, "TEST_MORE_RECIPES", args.recipe, "test table")
-        return decl, f"{PROG} --test --recipe {args.recipe}"
+        if not args.train_seed:
+            return decl, f"{PROG} --test --recipe {args.recipe}"
+        more = getattr(data, "TEST_MORE_RECIPE_SEEDS", {})
+        if (args.recipe, args.train_seed) not in more:
+            seeds = ", ".join(str(n) for n in sorted({0, *(n for r, n in more if r == args.recipe)}))
+            raise ValueError(f"no test table is declared at recipe {args.recipe!r} and training seed "
+                             f"{args.train_seed} (declared seeds: {seeds}; TEST_MORE_RECIPE_SEEDS in "
+                             "bench/results_matrix.py)")
+        return more[(args.recipe, args.train_seed)], \
+            f"{PROG} --test --recipe {args.recipe} --train-seed {args.train_seed}"
     if args.train_seed:
         more = getattr(data, "TEST_MORE_SEEDS", {})
         if args.demos is not None and args.demos != data.SETTINGS["demos"]:

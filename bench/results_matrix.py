@@ -173,3 +173,21 @@ TEST_MORE_RECIPES = {
                                        "fourier_octaves": 2, "compile_search": True},
                           "runs": tuple(f"{task}/{method}/s0" for task in _RECIPE_ORDER for method in METHODS)},
 }
+
+
+# A second training seed of a later recipe's test table, beside it and never in its place, by (recipe, seed)
+# (docs/RESULTS.md, "A second training seed with two octaves and the compiled search", declared before its first
+# run): the recipe's tasks, demos (its work folder: the same collected episodes; checkpoints are named by seed),
+# settings and evaluation episodes, training seed alone differing. `fp-bench results --test --recipe NAME
+# --train-seed N` runs it; its report sets the two seeds side by side ("beside": the recipe's seed-0 records).
+# Task by task, both methods each, the tasks whose seed-0 difference between the methods was largest first (ties
+# in the table's order); the order only says which runs a short session makes first.
+_RECIPE_SEED_ORDER = ("basketball", "peg-insert-side", "stick-pull", "push", "shelf-place", "dial-turn",
+                      "window-open", "sweep-into", "pick-place", "coffee-button")
+TEST_MORE_RECIPE_SEEDS = {
+    ("fourier2-shift2cm", 1): {
+        "work": TEST_MORE_RECIPES["fourier2-shift2cm"]["work"], "folder": "test-fourier2-shift2cm-s1",
+        "tables": "-fourier2-shift2cm-s1", "settings": TEST_MORE_RECIPES["fourier2-shift2cm"]["settings"],
+        "beside": TEST_MORE_RECIPES["fourier2-shift2cm"]["folder"],
+        "runs": tuple(f"{task}/{method}/s1" for task in _RECIPE_SEED_ORDER for method in METHODS)},
+}

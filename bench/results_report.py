@@ -259,6 +259,9 @@ TITLES = {"summary": "Summary (success %, fixed final checkpoint)", "protocol-fi
           "test-set-shift2cm": "The test set with the scene shift of 2 cm",
           "test-pending-shift2cm": "Pending runs of the test set with the scene shift",
           "test-against-shift2cm": "The test set with and without the scene shift",
+          "test-set-fourier2-shift2cm-s1": "The test set with two octaves at training seed 1",
+          "test-pending-fourier2-shift2cm-s1": "Pending runs with two octaves at training seed 1",
+          "test-seeds-fourier2-shift2cm-s1": "Two octaves' two training seeds side by side",
           "dev-against-shift2cm": "The development tasks with and without the scene shift",
           "dev-against-fourier-shift2cm": "The development tasks with and without Fourier features",
           "dev-against-fourier2-shift2cm": "The development tasks with and without 2 octaves and the compiled search"}

@@ -557,7 +557,9 @@ def test_the_test_set_at_another_recipe_has_its_own_folders_settings_and_tables(
         data, capsys,
         (["--test", "--recipe", "shift9cm", "--list"], "no test table is declared at recipe 'shift9cm' (declared: shift1cm;"),
         (["--recipe", "shift1cm", "--list"], "--recipe names a test table or a next matrix; give it with --test"),
-        (["--test", "--recipe", "shift1cm", "--train-seed", "1", "--list"], "name different test tables"),
+        (["--test", "--recipe", "shift1cm", "--train-seed", "1", "--list"],
+         "no test table is declared at recipe 'shift1cm' and training seed 1 (declared seeds: 0;"),
+        (["--test", "--recipe", "shift1cm", "--demos", "3", "--list"], "--recipe and --demos name different"),
         (["--test", "--recipe", "shift1cm", "--augment-shift", "0.05", "--list"], "drop --augment-shift"))
 
 
@@ -597,7 +599,8 @@ def test_the_declared_test_set_with_20_demos_differs_from_the_test_set_in_its_de
 
 
 @pytest.mark.parametrize("table", [["--demos", "20"], ["--train-seed", "1"], ["--recipe", "shift2cm"],
-                                   ["--recipe", "fourier2-shift2cm"]])
+                                   ["--recipe", "fourier2-shift2cm"],
+                                   ["--recipe", "fourier2-shift2cm", "--train-seed", "1"]])
 def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give(tmp_path, table):
     report = tmp_path / "RESULTS.md"
     report.write_text((REPO / "docs" / "RESULTS.md").read_text())
@@ -611,16 +614,18 @@ def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give
         assert record_settings(rec) == m.settings.to_dict() and rec["task"] in results_matrix.TEST_TASKS, path.name
 
 
-def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_training_seed_alone():
-    for path in (REPO / "docs" / "results" / "test-s1").glob("*__s1.json"):
+@pytest.mark.parametrize("second, first", [("test-s1", "test"), ("test-fourier2-shift2cm-s1", "test-fourier2-shift2cm")])
+def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_training_seed_alone(second, first):
+    second, first_folder = REPO / "docs" / "results" / second, REPO / "docs" / "results" / first
+    for path in second.glob("*__s1.json"):
         rec = json.loads(path.read_text())
-        first = json.loads((REPO / "docs" / "results" / "test" / path.name.replace("__s1.json", "__s0.json")).read_text())
+        first = json.loads((first_folder / path.name.replace("__s1.json", "__s0.json")).read_text())
         assert rec["train_seed"] == 1 and record_settings(rec) == record_settings(first), path.name
         assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
         same = ("eval_seeds", "episodes", "layout_stream", "crop", "n_points", "demos")
         assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
-    for path in (REPO / "docs" / "results" / "test-s1").glob("*__expert.json"):     # the same episodes, again
-        rec, first = (json.loads(p.read_text()) for p in (path, REPO / "docs" / "results" / "test" / path.name))
+    for path in second.glob("*__expert.json"):     # the same episodes, again
+        rec, first = (json.loads(p.read_text()) for p in (path, first_folder / path.name))
         assert rec["success_per_seed"] == first["success_per_seed"], path.name
 
 
@@ -657,6 +662,52 @@ def test_the_test_set_at_another_training_seed_shares_its_demos_and_sets_the_see
         (["--test", "--train-seed", "1", "--runs", "push/ddim/s0", "--list"],
          "push/ddim/s0: not a run of this test table (its training seed: s1;"),
         (["--test", "--runs", "push/ddim/s1", "--list"], "its training seed: s0;"))
+
+
+def test_a_recipe_s_second_training_seed_shares_its_demos_and_sets_its_seeds_side_by_side(tmp_path, capsys):
+    tiny = {"preset": "tiny", "steps": 4, "batch_size": 8, "n_points": 64, "demos": 2, "episodes": 1,
+            "eval_seeds": (0, 1), "max_steps": 100, "eval_every": 2, "threads": 1, "rollout_episodes": 0,
+            "augment_shift": 0.01}
+    report = tmp_path / "R.md"
+    data = _data()
+    data.TEST_MORE_RECIPES = {"shift1cm": {"work": str(tmp_path / "w"), "folder": str(tmp_path / "d"),
+                                           "report": str(report), "tables": "-shift1cm", "settings": tiny,
+                                           "runs": ("coffee-button/flowpolicy/s0", "coffee-button/ddim/s0")}}
+    data.TEST_MORE_RECIPE_SEEDS = {("shift1cm", 1): {
+        "work": str(tmp_path / "w"), "folder": str(tmp_path / "d1"), "report": str(report),
+        "tables": "-shift1cm-s1", "settings": tiny, "beside": str(tmp_path / "d"),
+        "runs": ("coffee-button/flowpolicy/s1", "coffee-button/ddim/s1", "push/ddim/s1")}}
+    fakes = Fakes()
+    assert results.main(["--test", "--recipe", "shift1cm"], commands=fakes, data=data) == 0
+    assert results.main(["--test", "--recipe", "shift1cm", "--train-seed", "1", "--runs", "coffee-button/flowpolicy/s1",
+                         "--runs", "coffee-button/ddim/s1"], commands=fakes, data=data) == 0
+    assert fakes.calls.count("fp-collect") == 1 and fakes.calls.count("fp-train") == 4   # seed 1 reuses the demos
+    rec = json.loads((tmp_path / "d1" / "coffee-button__ddim__s1.json").read_text())
+    assert rec["train_seed"] == 1 and rec["settings"]["augment_shift"] == 0.01 and "--seed 1" in rec["commands"]["train"]
+    assert not (tmp_path / "d" / "coffee-button__ddim__s1.json").exists()
+    text = report.read_text()
+    assert "<!-- fp-bench results: test-set-shift1cm-s1 -->" in text
+    assert "<!-- fp-bench results: test-seeds-shift1cm-s1 -->" in text
+    assert "| easy | coffee-button | 50.0 / 50.0 | 50.0 / 50.0 | 50.0 / 50.0 |" in text
+    assert "`push/ddim/s1`: `fp-bench results --test --recipe shift1cm --train-seed 1 --runs push/ddim/s1`" in text
+    _refused_in_one_line(
+        data, capsys,
+        (["--test", "--recipe", "shift1cm", "--train-seed", "2", "--list"],
+         "no test table is declared at recipe 'shift1cm' and training seed 2 (declared seeds: 0, 1;"),
+        (["--test", "--recipe", "shift1cm", "--train-seed", "1", "--runs", "push/ddim/s0", "--list"],
+         "push/ddim/s0: not a run of this test table (its training seed: s1;"))
+
+
+def test_the_declared_two_octave_second_seed_differs_from_its_first_in_the_training_seed_alone():
+    first, more = results_matrix.TEST_MORE_RECIPES["fourier2-shift2cm"], \
+        results_matrix.TEST_MORE_RECIPE_SEEDS[("fourier2-shift2cm", 1)]
+    assert more["settings"] == first["settings"] and more["work"] == first["work"]
+    assert sorted(more["runs"]) == sorted(r.replace("/s0", "/s1") for r in first["runs"])
+    assert more["folder"] != first["folder"] and more["beside"] == first["folder"] and "against" not in more
+    m = results.matrix(results.build_parser().parse_args(["--test", "--recipe", "fourier2-shift2cm",
+                                                          "--train-seed", "1"]))
+    assert m.command == "fp-bench results --test --recipe fourier2-shift2cm --train-seed 1"
+    assert m.settings.compile_search and m.settings.fourier_octaves == 2 and m.tables == "-fourier2-shift2cm-s1"
 
 
 def _rec(task: str, method: str, seed: int, rate: float) -> dict:
