@@ -616,17 +616,17 @@ def test_the_committed_tables_of_the_other_test_tables_are_what_their_jsons_give
 
 @pytest.mark.parametrize("second, first", [("test-s1", "test"), ("test-fourier2-shift2cm-s1", "test-fourier2-shift2cm")])
 def test_the_committed_second_seed_records_differ_from_the_first_seed_s_in_the_training_seed_alone(second, first):
-    second, first_folder = REPO / "docs" / "results" / second, REPO / "docs" / "results" / first
-    for path in second.glob("*__s1.json"):
+    second_folder, first_folder = REPO / "docs" / "results" / second, REPO / "docs" / "results" / first
+    for path in second_folder.glob("*__s1.json"):
         rec = json.loads(path.read_text())
-        first = json.loads((first_folder / path.name.replace("__s1.json", "__s0.json")).read_text())
-        assert rec["train_seed"] == 1 and record_settings(rec) == record_settings(first), path.name
-        assert rec["checkpoint"]["data_hash"] == first["checkpoint"]["data_hash"], f"{path.name}: other demos"
+        rec0 = json.loads((first_folder / path.name.replace("__s1.json", "__s0.json")).read_text())
+        assert rec["train_seed"] == 1 and record_settings(rec) == record_settings(rec0), path.name
+        assert rec["checkpoint"]["data_hash"] == rec0["checkpoint"]["data_hash"], f"{path.name}: other demos"
         same = ("eval_seeds", "episodes", "layout_stream", "crop", "n_points", "demos")
-        assert {k: rec[k] for k in same} == {k: first[k] for k in same}, path.name      # the same evaluation
-    for path in second.glob("*__expert.json"):     # the same episodes, again
-        rec, first = (json.loads(p.read_text()) for p in (path, first_folder / path.name))
-        assert rec["success_per_seed"] == first["success_per_seed"], path.name
+        assert {k: rec[k] for k in same} == {k: rec0[k] for k in same}, path.name      # the same evaluation
+    for path in second_folder.glob("*__expert.json"):     # the same episodes, again
+        rec, rec0 = (json.loads(p.read_text()) for p in (path, first_folder / path.name))
+        assert rec["success_per_seed"] == rec0["success_per_seed"], path.name
 
 
 def test_the_test_set_at_another_training_seed_shares_its_demos_and_sets_the_seeds_side_by_side(tmp_path, capsys):
