@@ -15,6 +15,8 @@ DEV_TASKS = {
     "box-close": "medium",      # added 2026-12-22, before its first run: sweep did not show the shortfall
     "bin-picking": "medium",    # added 2026-12-22, before their first runs: box-close did not show it either
     "soccer": "medium",
+    "hand-insert": "hard",      # added 2026-12-25, before their first runs, to look for the test set's gap between
+    "pick-out-of-hole": "hard",  # the methods (DDIM-10 ahead on the medium group) on tasks outside it
 }
 TEST_TASKS = {
     "coffee-button": "easy", "dial-turn": "easy", "window-open": "easy",
