@@ -35,7 +35,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from . import results_matrix
-from .results_report import build, build_test
+from .results_report import build, build_test, wilson
 from .results_stages import (EXPERT, Commands, Matrix, ResultsError, Run, Settings, ensure_evaluated, ensure_expert,
                              eval_argv, parse_run, read_header, read_json, record_run, sha256, shell, success,
                              write_json)
@@ -300,9 +300,10 @@ def run_all(m: Matrix, runs: list, commands: Commands, log, no_train_after: tupl
             log(f"== {r.label} (started {time.strftime('%H:%M', time.gmtime())} UTC)")
             t0 = time.monotonic()
             rec = record_run(r, m, commands, log)
-            log(f"{r.label}: success {rec['success_mean']:.3f} +- {rec['success_std']:.3f} ({rec['successes']}/"
-                f"{rec['episodes']}), {rec['train_seconds']:.0f} s training, "
-                f"{(time.monotonic() - t0) / 60:.1f} min in all")
+            lo, hi = wilson(rec["successes"], rec["episodes"])
+            log(f"{r.label}: success {rec['success_mean']:.3f} ({rec['successes']}/{rec['episodes']}, 95% CI "
+                f"{lo:.2f}-{hi:.2f}; std over env seeds {rec['success_std']:.3f}), {rec['train_seconds']:.0f} s "
+                f"training, {(time.monotonic() - t0) / 60:.1f} min in all")
         with run_lock(m.docs / f"{r.task}__expert.json") as held:
             if held:
                 ensure_expert(r.task, m, commands, log)

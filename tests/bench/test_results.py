@@ -106,7 +106,8 @@ def test_each_stage_runs_once_and_the_log_says_how_long_a_run_took(pipeline):
         ["fp-collect", "fp-train", "fp-eval", EXPERT, EXPERT, "fp-eval"]     # the last: the shipped file, per call
     log = (pipeline / "log.txt").read_text()
     assert re.search(rf"^== {RUN} \(started \d\d:\d\d UTC\)$", log, re.M)
-    assert re.search(rf"^{RUN}: success 0.500 \+- 0.500 \(1/2\), \d+ s training, \d+\.\d min in all$", log, re.M)
+    assert re.search(rf"^{RUN}: success 0.500 \(1/2, 95% CI 0.09-0.91; std over env seeds 0.500\), \d+ s training, "
+                     rf"\d+\.\d min in all$", log, re.M)
     assert f"  $ fp-train --data {pipeline}/work/data/door-open.zarr " in log      # each stage's command line
 
 
