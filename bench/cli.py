@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("pooled", help="whether a checkpoint's point encoder sees the object: its share of the max-pooled "
                    "channels and the change without its points (fp-bench pooled --help)", add_help=False)
 
+    sub.add_parser("sight", help="what the policy's cloud shows of a Metaworld task's object and goal, layout by "
+                   "layout (fp-bench sight --help)", add_help=False)
+
     tr = sub.add_parser("train", help="training-loop steps/s and held-out MSE of the training candidates")
     tr.add_argument("--presets", default="cpu-small")
     tr.add_argument("--points", type=int, default=512)
@@ -201,6 +204,9 @@ def _main(argv: list[str] | None) -> int:
     if argv[:1] == ["pooled"]:
         from . import pooled
         return pooled.main(argv[1:])
+    if argv[:1] == ["sight"]:
+        from . import sight
+        return sight.main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
