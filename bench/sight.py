@@ -12,7 +12,6 @@ marker can stand elsewhere: `marker_off_cm` is its distance from the goal on tha
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
@@ -108,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from flowpolicy.sim_worker.cli_common import write_json
     from flowpolicy.sim_worker.seeding import parse_seeds
     from flowpolicy.user_errors import user_errors
     with user_errors("fp-bench sight"):
@@ -116,9 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         result = run([t for t in args.tasks.split(",") if t], args.layouts, parse_seeds(args.seeds), args.episodes,
                      args.radius / 100)
         print("\n".join(summary_lines(result)))
-        if args.json:
-            with open(args.json, "w") as f:
-                f.write(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
         return 0
 
 
